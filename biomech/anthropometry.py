@@ -39,7 +39,9 @@ class SegmentRow:
 
 # de Leva 1996 Table 4; COM percentages re-referenced to the chain's proximal end.
 DE_LEVA: dict[str, SegmentRow] = {
-    "upper_arm": SegmentRow((275.1, 281.7), (2.55, 2.71), (57.54, 57.72), (27.8, 28.5), (26.0, 26.9)),
+    "upper_arm": SegmentRow(
+        (275.1, 281.7), (2.55, 2.71), (57.54, 57.72), (27.8, 28.5), (26.0, 26.9)
+    ),
     "forearm": SegmentRow((264.3, 268.9), (1.38, 1.62), (45.59, 45.74), (26.1, 27.6), (25.7, 26.5)),
     "hand": SegmentRow((78.0, 86.2), (0.56, 0.61), (74.74, 79.00), (53.1, 62.8), (45.4, 51.3)),
     "thigh": SegmentRow((368.5, 422.2), (14.78, 14.16), (63.88, 59.05), (36.9, 32.9), (36.4, 32.9)),

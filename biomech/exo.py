@@ -179,6 +179,7 @@ class ExoLaw:
                 + self.gamma * self.gravity * (0.5 * b.hat_mass * b.thigh_length
                                                + b.thigh_mass * b.thigh_com)
             )
-            E[k, self.hip_index] = self.legs * self.gamma * self.gravity * 0.5 * b.hat_mass * b.hat_com
+            hip_load = 0.5 * b.hat_mass * b.hat_com
+            E[k, self.hip_index] = self.legs * self.gamma * self.gravity * hip_load
             E[k, n + k] = -self.legs * self.k_d
         return E

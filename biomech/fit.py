@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy import linalg, optimize
+from scipy import optimize
 
 from .exo import ExoLaw
 from .ipcurve import IPCurve
@@ -37,7 +37,14 @@ from .ipmodel import (
     model_ip_curve,
     plant_matrices,
 )
-from .lqr import R_EIGENVALUE_FLOOR, ControllerError, check_stabilizable, paper_R, shiozawa_R
+from .lqr import (
+    R_EIGENVALUE_FLOOR,
+    ControllerError,
+    check_stabilizable,
+    paper_R,
+    shiozawa_R,
+    solve_riccati,
+)
 from .presets import BodyModel
 
 ParamSpace = Literal["paper", "shiozawa"]
@@ -105,7 +112,7 @@ class _ResponseCache:
         if eig.min() <= R_EIGENVALUE_FLOOR:
             return None
         try:
-            P = linalg.solve_continuous_are(self.A, self.B, self.Q, R)
+            P = solve_riccati(self.A, self.B, self.Q, R)
         except (np.linalg.LinAlgError, ValueError):
             return None
         K = np.linalg.solve(R, self.B.T @ P)

@@ -95,10 +95,8 @@ def plant_matrices(body: BodyModel, exo: ExoLaw | None) -> tuple[np.ndarray, ...
 def closed_loop(spec: ModelSpec) -> ClosedLoop:
     """Solve the LQR and assemble the closed loop of ``spec``."""
     A_p, B, C_p, D = plant_matrices(spec.body, spec.exo)
-    if spec.lqr_includes_exo or spec.exo is None:
-        design_A = A_p
-    else:
-        design_A = spec.body.chain.linearize().A
+    bare = spec.exo is None or not spec.lqr_includes_exo
+    design_A = spec.body.chain.linearize().A if bare else A_p
     ctrl = lqr(design_A, B, spec.Q, spec.R)
     A_cl = A_p - B @ ctrl.K
     if np.linalg.eigvals(A_cl).real.max() >= 0:

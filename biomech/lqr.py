@@ -98,6 +98,18 @@ def check_stabilizable(A: np.ndarray, B: np.ndarray, tol: float = 1e-9) -> None:
             )
 
 
+def solve_riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Stabilising solution ``P`` of ``A'P + PA - P B R^-1 B' P + Q = 0``, scaled for accuracy.
+
+    With the paper's ``R = alpha R0`` and ``alpha`` up to 1e10 the direct solve loses almost
+    every digit (relative residual ~0.4 at alpha = 1e10 for the stance TIP). Dividing the cost
+    by ``s = ||R||`` leaves the optimal gain unchanged: solve with ``Q/s`` and ``R/s`` and
+    return ``P = s P~``; the residual is then ~1e-12 relative to the equation's terms.
+    """
+    scale = float(np.abs(R).max())
+    return scale * linalg.solve_continuous_are(A, B, Q / scale, R / scale)
+
+
 @dataclass(frozen=True)
 class LQRController:
     """An LQR gain with its Riccati solution and closed-loop matrix."""
@@ -138,7 +150,7 @@ def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray | None, R: np.ndarray) -> LQ
         raise ControllerError("Q must be symmetric positive semi-definite")
     check_stabilizable(A, B)
     try:
-        P = linalg.solve_continuous_are(A, B, Q, R)
+        P = solve_riccati(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ControllerError(f"the Riccati equation has no stabilising solution: {exc}") from exc
     K = np.linalg.solve(R, B.T @ P)
