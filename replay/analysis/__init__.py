@@ -1,0 +1,1 @@
+"""Signal analyses on recorded data (no I/O)."""
