@@ -102,17 +102,39 @@ def _propagate_modal(
     if np.linalg.cond(V) > 1e8:
         return _propagate_loop(phi, _rows_times(w, gamma.T), x0)
     V_inv = np.linalg.inv(V)
-    e = (w.reshape(-1, w.shape[-1]) @ (V_inv @ gamma).T).T.reshape(n2, trials, samples)
-    z0 = np.asarray(x0, dtype=complex) @ V_inv.T  # (trials, n2)
-    z = np.empty((trials, samples, n2), dtype=complex)
-    z[:, 0] = z0
-    for m in range(n2):
-        # filtered_k = z_{k+1}: the drive of sample k reaches the state of sample k + 1.
-        filtered, _ = signal.lfilter(
-            [1.0], [1.0, -lam[m]], e[m, :, :-1], axis=1, zi=(lam[m] * z0[:, m])[:, None]
-        )
-        z[:, 1:, m] = filtered
-    return (z.reshape(-1, n2) @ V.T).real.reshape(trials, samples, n2)
+    tol = 1e-12 * np.abs(lam)
+    real_modes = np.flatnonzero(np.abs(lam.imag) <= tol)
+    pair_modes = np.flatnonzero(lam.imag > tol)  # one of each conjugate pair
+    if real_modes.size + 2 * pair_modes.size != n2:
+        return _propagate_loop(phi, _rows_times(w, gamma.T), x0)
+    flat_w = w.reshape(-1, w.shape[-1])
+    states = np.zeros((trials * samples, n2))
+    for modes, dtype, weight in ((real_modes, float, 1.0), (pair_modes, complex, 2.0)):
+        if modes.size == 0:
+            continue
+        # Real modes run in real arithmetic; a conjugate pair's states are conjugate, so one
+        # mode of each pair is filtered and contributes 2 Re(v z).
+        to_modal = V_inv[modes] @ gamma
+        lam_m = lam[modes]
+        if dtype is float:
+            to_modal, lam_m = to_modal.real, lam_m.real
+        e = (flat_w @ to_modal.T).T.reshape(modes.size, trials, samples)
+        z0 = np.asarray(x0) @ V_inv[modes].T  # (trials, modes)
+        if dtype is float:
+            z0 = z0.real
+        z = np.empty((trials, samples, modes.size), dtype=dtype)
+        z[:, 0] = z0
+        for m in range(modes.size):
+            # filtered_k = z_{k+1}: the drive of sample k reaches the state of sample k + 1.
+            filtered, _ = signal.lfilter(
+                [1.0], [1.0, -lam_m[m]], e[m, :, :-1], axis=1, zi=(lam_m[m] * z0[:, m])[:, None]
+            )
+            z[:, 1:, m] = filtered
+        back = weight * V[:, modes].T
+        if dtype is float:
+            back = back.real
+        states += (z.reshape(-1, modes.size) @ back).real
+    return states.reshape(trials, samples, n2)
 
 
 def _rows_times(a: np.ndarray, M: np.ndarray) -> np.ndarray:

@@ -1,0 +1,1 @@
+"""Device families: codec (pure), driver (transport), twin (simulated device)."""

@@ -1,0 +1,7 @@
+"""Chest IMU (LP-RESEARCH LPMS).
+
+Modules
+-------
+lpbus
+    LP-BUS codec (pure): frames, commands of both firmware generations, data packets.
+"""
