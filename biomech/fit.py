@@ -177,6 +177,11 @@ def fit_shiozawa(
         raise ValueError(f"the shiozawa parametrisation needs a two-joint model, not {body.n}")
     f, y, mask = _check_target(frequency_hz, target)
     g = {**SHIOZAWA_DEFAULT_GRID, **(grid or {})}
+    if "alpha" in g:
+        alphas = np.atleast_1d(np.asarray(g.pop("alpha"), dtype=float))
+        if alphas.size != 1:
+            raise ValueError("the shiozawa parametrisation fixes alpha: give one value")
+        alpha = float(alphas[0])
     betas, sigmas, omegas = (_axis(g[k], k) for k in ("beta", "sigma_r", "omega"))
     if np.any(betas <= 0):
         raise ValueError("grid axis 'beta' must be positive (R has 1/beta)")
@@ -200,8 +205,11 @@ def fit_shiozawa(
     best_rmse = float(rmse[i, j, k])
     refined = False
     if refine:
+        bounds = [(np.log(betas.min()), np.log(betas.max())),
+                  (np.log(sigmas.min()), np.log(sigmas.max())),
+                  (omegas.min(), omegas.max())]
         best, best_rmse, refined = _refine_shiozawa(body, f, y, mask, best, best_rmse, Q, exo,
-                                                    band_width, fs)
+                                                    band_width, fs, bounds)
     spec = ModelSpec(body, R=shiozawa_R(alpha, best["beta"], best["omega"]),
                      noise=[best["sigma_r"], 1.0], Q=Q, exo=exo)
     curve = model_ip_curve(spec, f, band_width=band_width, fs=fs)
@@ -216,14 +224,18 @@ def fit_shiozawa(
     )
 
 
-def _refine_shiozawa(body, f, y, mask, best, best_rmse, Q, exo, band_width, fs):
-    """Nelder-Mead from the grid optimum in (log beta, log sigma_r, omega)."""
+def _refine_shiozawa(body, f, y, mask, best, best_rmse, Q, exo, band_width, fs, bounds):
+    """Bounded Nelder-Mead from the grid optimum in (log beta, log sigma_r, omega).
+
+    The search stays inside the grid's box; points whose R is (nearly) singular are rejected
+    with a margin of 10x the positive-definiteness floor so the optimum is an interior one.
+    """
     alpha = best["alpha"]
 
     def cost(p: np.ndarray) -> float:
         beta, sigma_r, omega = np.exp(p[0]), np.exp(p[1]), p[2]
         R = shiozawa_R(alpha, beta, omega)
-        if np.linalg.eigvalsh(R).min() <= R_EIGENVALUE_FLOOR:
+        if np.linalg.eigvalsh(R / alpha).min() <= 10 * R_EIGENVALUE_FLOOR:
             return 1e6
         try:
             spec = ModelSpec(body, R=R, noise=[sigma_r, 1.0], Q=Q, exo=exo)
@@ -233,7 +245,7 @@ def _refine_shiozawa(body, f, y, mask, best, best_rmse, Q, exo, band_width, fs):
         return float(_rmse(r, y, mask))
 
     x0 = np.array([np.log(best["beta"]), np.log(best["sigma_r"]), best["omega"]])
-    res = optimize.minimize(cost, x0, method="Nelder-Mead",
+    res = optimize.minimize(cost, x0, method="Nelder-Mead", bounds=bounds,
                             options={"xatol": 1e-4, "fatol": 1e-8, "maxiter": 600})
     if res.fun < best_rmse:
         out = {"alpha": alpha, "beta": float(np.exp(res.x[0])),

@@ -44,7 +44,7 @@ def band_centres(
     if width <= 0 or fmin <= 0 or fmax < fmin:
         raise ValueError(f"bad band layout: fmin={fmin}, fmax={fmax}, width={width}")
     count = int(np.floor((fmax - fmin) / width + 1e-9)) + 1
-    return fmin + width * np.arange(count)
+    return np.round(fmin + width * np.arange(count), 10)
 
 
 @dataclass(frozen=True)
