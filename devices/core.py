@@ -236,3 +236,63 @@ def run_with_reconnect(driver: Driver, sink: SampleSink, *, attempts: int = 5,
                 driver.close()
             sleep(next(delays))
     raise DeviceError(f"{driver.name}: gave up after {attempts} attempts: {last}") from last
+
+
+@dataclass
+class FaultPlan:
+    """Fault injection for twins; every probability is per frame, times are in seconds.
+
+    ``dropout_prob``: the frame is not sent. ``corrupt_prob``: one byte of the frame is flipped
+    (a codec must count it as bad and resynchronise). ``jitter_s``: uniform extra send delay in
+    ``[0, jitter_s]``. ``disconnect_after_s``: the twin drops the connection once after this
+    long (``reconnect_after_s`` later it accepts again). ``stuck_after_s``: values freeze
+    (the last frame repeats with a fresh counter). ``seed`` makes the draws reproducible.
+    """
+
+    dropout_prob: float = 0.0
+    corrupt_prob: float = 0.0
+    jitter_s: float = 0.0
+    disconnect_after_s: float | None = None
+    reconnect_after_s: float = 0.5
+    stuck_after_s: float | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("dropout_prob", "corrupt_prob"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {value}")
+        if self.jitter_s < 0:
+            raise ValueError("jitter_s must be non-negative")
+
+
+class Twin(abc.ABC):
+    """A simulated device speaking the real wire protocol (the device's side of it)."""
+
+    family: str = "device"
+
+    def __init__(self, name: str, *, clock: Clock | None = None,
+                 faults: FaultPlan | None = None) -> None:
+        self.name = name
+        self.clock: Clock = clock or DEFAULT_CLOCK
+        self.faults = faults or FaultPlan()
+
+    @property
+    @abc.abstractmethod
+    def address(self) -> str:
+        """Where a driver connects: a serial URL (pty path or ``socket://``), a CAN channel..."""
+
+    @abc.abstractmethod
+    def start(self) -> None:
+        """Start serving (background thread); returns once ``address`` is usable."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Stop serving and release every resource (idempotent)."""
+
+    def __enter__(self) -> Twin:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

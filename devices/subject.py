@@ -40,10 +40,18 @@ from biomech.simulate import discretize
 
 Gait = Literal["stance", "kneeling"]
 
+def _kneeling_sigma(toi: int) -> tuple[float, float]:
+    knee = 0.3 if toi in (3, 4, 7, 8) else 1.0  # the device lowers the knee's noise
+    gain = 1.3 if toi in (2, 4, 6, 8) else 1.0  # high elevation raises it
+    return (knee * gain, gain)
+
+
 KNEELING_CONTROLLERS: dict[int, ControllerParams] = {
-    toi: ControllerParams(1e6, (0.5, 2.0), (1.0, 1.0)) for toi in range(1, 9)
+    toi: ControllerParams(1e6, (0.5, 2.0), _kneeling_sigma(toi)) for toi in range(1, 9)
 }
-"""Kneeling DIP controllers per TOI: the paper prints none; our documented default."""
+"""Kneeling DIP controllers per TOI. The paper prints none; our documented default follows its
+stance findings: the device lowers the knee's neuromechanical noise (TOI 3, 4, 7, 8, as its
+Table 6 does for stance) and high elevation (TOI 2, 4, 6, 8) raises the noise by 30 %."""
 
 
 @dataclass
@@ -63,6 +71,7 @@ class SubjectConfig:
     height_m: float = 1.75
     ankle_x_m: float = -0.04  # ankle (or knee) behind the plate centre
     chest_fraction: float = 0.65  # chest IMU position along the top link
+    subject_adapts: bool = False  # design the LQR for body + device (True) or body alone
     controller: ControllerParams | None = None
     exo_law: ExoLaw | None = field(default=None, repr=False)
 
@@ -139,7 +148,7 @@ class SimulatedSubject:
             params = KNEELING_CONTROLLERS.get(cfg.toi, KNEELING_CONTROLLERS[1])
         self.params = params
         self.exo_law = cfg.exo_law or default_exo_law(self.sagittal_body, on=True)
-        design_exo = self.exo_law if cfg.exo_on else None
+        design_exo = self.exo_law if (cfg.exo_on and cfg.subject_adapts) else None
         self.sagittal = _PlaneModel(self.sagittal_body, paper_R(params.alpha, params.beta),
                                     design_exo, cfg.dt_s)
         self._sigma = np.asarray(params.sigma, dtype=float) * cfg.noise_scale_nm
