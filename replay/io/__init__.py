@@ -1,0 +1,1 @@
+"""Reading recorded sessions (MCAP), complete, truncated or recovered."""
