@@ -43,6 +43,9 @@ class Clock(Protocol):
 class RealClock:
     """Wall time from a monotonic base: ``wall0 + (monotonic - mono0)``; never jumps back."""
 
+    speed = 1.0
+    epoch = 0
+
     def __init__(self) -> None:
         self._mono0 = time.monotonic_ns()
         self._wall0 = time.time_ns()
@@ -58,6 +61,48 @@ class RealClock:
         delay = (t_ns - self.now_ns()) / 1e9
         if delay > 0:
             time.sleep(delay)
+
+
+class ScaledClock:
+    """Simulated wall time running ``speed`` times faster than real time, shared by the
+    engine and every twin of a dry run (``exolab run --speed N``).
+
+    ``now = t0 + speed * (monotonic - mono0) + skipped``. :meth:`skip` jumps over idle time
+    (rests, countdowns at ``--speed max``): sleepers wake, and ``epoch`` increments so that
+    deadline-driven twins restart their schedule at the new time instead of producing the
+    skipped samples in a burst.
+    """
+
+    def __init__(self, speed: float = 1.0, *, start_ns: int | None = None) -> None:
+        if not speed > 0:
+            raise ValueError(f"speed must be positive, got {speed}")
+        self.speed = float(speed)
+        self._mono0 = time.monotonic_ns()
+        self._t0 = time.time_ns() if start_ns is None else int(start_ns)
+        self._skipped = 0
+        self.epoch = 0
+        self._cond = threading.Condition()
+
+    def now_ns(self) -> int:
+        return self._t0 + int(self.speed * (time.monotonic_ns() - self._mono0)) + self._skipped
+
+    def sleep_until(self, t_ns: int) -> None:
+        with self._cond:
+            while True:
+                remaining = t_ns - self.now_ns()
+                if remaining <= 0:
+                    return
+                epoch = self.epoch
+                self._cond.wait(timeout=remaining / self.speed / 1e9)
+                if self.epoch != epoch:
+                    return
+
+    def skip(self, duration_ns: int) -> None:
+        """Advance simulated time by ``duration_ns`` at once."""
+        with self._cond:
+            self._skipped += max(0, int(duration_ns))
+            self.epoch += 1
+            self._cond.notify_all()
 
 
 DEFAULT_CLOCK = RealClock()

@@ -12,6 +12,7 @@ import click
 
 from runtime.commands import ExolabGroup
 from runtime.commands.analysis import ANALYSIS_GROUPS
+from runtime.commands.protocol import PROTOCOL_GROUPS
 
 
 def _version() -> str:
@@ -27,7 +28,7 @@ def cli() -> None:
     """exolab: experiment runtime and replayer for exoskeleton-assisted balance studies."""
 
 
-for _group in ANALYSIS_GROUPS:
+for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS):
     cli.add_command(_group)
 
 
