@@ -22,6 +22,7 @@ rests are skipped on the clock instead of waited out.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import queue
 import time
@@ -50,7 +51,7 @@ class EngineError(RuntimeError):
     """The session cannot go on (preflight failed, a command was not acknowledged...)."""
 
 
-class SessionAborted(EngineError):
+class SessionAbortedError(EngineError):
     """The operator (or a fatal condition) aborted the session."""
 
 
@@ -293,7 +294,7 @@ class Engine:
         if event.kind == "abort":
             self._set_state(State.ABORTED)
             self._mark("abort", reason=event.reason, source=event.source, trial=trial.index)
-            raise SessionAborted(f"session aborted during trial {trial.index}: "
+            raise SessionAbortedError(f"session aborted during trial {trial.index}: "
                                  f"{event.reason or 'operator'}")
         self._mark("redo", trial=trial.index, reason=event.reason or event.kind)
         return "redo"
@@ -308,7 +309,7 @@ class Engine:
         if event is not None and event.kind == "abort":
             self._set_state(State.ABORTED)
             self._mark("abort", reason=event.reason, source=event.source, trial=None)
-            raise SessionAborted("session aborted during a rest")
+            raise SessionAbortedError("session aborted during a rest")
         self._mark("rest_stop", after=trial.index, skipped=skipped)
 
 

@@ -10,7 +10,7 @@ import pytest
 from devices.core import ScaledClock
 from protocols.loader import load_builtin
 from protocols.schedule import subject_schedule
-from runtime.engine import Engine, EngineError, Event, SessionAborted, SessionProgress
+from runtime.engine import Engine, EngineError, Event, SessionAbortedError, SessionProgress
 
 
 class RecordingControl:
@@ -114,21 +114,21 @@ def test_abort_raises_and_zeroes():
         engine.post(Event("abort", reason="operator"))
 
     threading.Thread(target=operator, daemon=True).start()
-    with pytest.raises(SessionAborted):
+    with pytest.raises(SessionAbortedError):
         engine.run()
     assert kinds(markers)[-1] == "abort"
     assert control.calls[-1] == ("zero",)
 
 
 def test_resume_skips_completed_trials():
-    engine, control, markers = make_engine(progress=SessionProgress(completed={1, 2, 3}))
+    engine, _, markers = make_engine(progress=SessionProgress(completed={1, 2, 3}))
     engine.run()
     started = [f["index"] for k, f in markers if k == "toi_start"]
     assert started == [4, 5, 6, 7, 8]
 
 
 def test_notes_do_not_interrupt():
-    engine, control, markers = make_engine(speed=500.0)
+    engine, _, markers = make_engine(speed=500.0)
     engine.post(Event("note", text="subject coughed"))
     engine.run()
     assert ("note", {"text": "subject coughed", "source": "operator"}) in markers
