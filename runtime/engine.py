@@ -163,10 +163,9 @@ class Engine:
                 "duration_s": trial.duration_s}
 
     def _safe(self) -> None:
-        try:
+        # zeroing is best effort here and must not mask the error being handled
+        with contextlib.suppress(Exception):
             self.control.exo_zero()
-        except Exception:
-            pass
 
     def _wait(self, duration_s: float, *, skippable_by: str | None = None,
               idle: bool = False) -> Event | None:
