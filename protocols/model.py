@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from scenes_spec.keys import DEVICES
+from scenes_spec.workpieces import WORKPIECES as _SCENE_WORKPIECES
 
 Gait = Literal["stance", "kneeling"]
 Elevation = Literal["LE", "HE"]
@@ -38,7 +39,8 @@ PROTOCOL_LETTERS: tuple[str, ...] = ("A", "B")
 ELEVATIONS: tuple[str, ...] = ("LE", "HE")
 SCENES: tuple[str, ...] = ("balance", "welding")
 TASKS: tuple[str, ...] = ("none", "welding")
-WORKPIECES: tuple[str, ...] = ("butt-straight", "fillet-L", "arc-curved")
+WORKPIECES: tuple[str, ...] = tuple(_SCENE_WORKPIECES)
+"""Workpiece ids of the VR contract (``scenes_spec.workpieces``)."""
 EXO_MODES: tuple[str, ...] = ("off", "stiffness", "pd_gravity")
 MODES_BY_GAIT: Mapping[str, tuple[str, ...]] = {
     "stance": ("off", "stiffness"),

@@ -63,7 +63,7 @@ def test_show_table() -> None:
         cells = row.split()
         assert cells[:3] == [str(trial.index), trial.protocol, str(trial.toi)]
         assert clock(trial.start_offset_s) in row
-    assert "welding: butt-straight" in "\n".join(rows[4:])
+    assert "welding: butt_straight" in "\n".join(rows[4:])
     assert rows[-1].rstrip().endswith("-")  # no rest after the last trial
     assert lines[10].startswith("total 1:03:40")
 

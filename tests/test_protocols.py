@@ -109,7 +109,7 @@ def test_builtin_protocols_load_with_the_papers_conditions(gait: str, letter: st
         assert set(t.devices) == set(DEVICE_NAMES)
         assert t.instructions and all(s.endswith(".") for s in t.instructions)
         if letter == "B":
-            assert (t.scene, t.task, t.workpiece) == ("welding", "welding", "butt-straight")
+            assert (t.scene, t.task, t.workpiece) == ("welding", "welding", "butt_straight")
         else:
             assert (t.scene, t.task, t.workpiece) == ("balance", "none", None)
         if t.exo.mode == "stiffness":
@@ -217,15 +217,15 @@ INVALID = [
      "toi[2].exo.gamma: 1 is not in (0, 1)"),
     ("kneeling_A.toml", _a(3, "k_d_nm_s_per_rad = 2.0", "k_d_nm_s_per_rad = 20"),
      "toi[3].exo.k_d_nm_s_per_rad: 20 is not in [0, 10]"),
-    ("stance_B.toml", _a(0, 'workpiece = "butt-straight"\n', ""),
-     "toi[0].workpiece: required when task is 'welding' (one of butt-straight, fillet-L, "
-     "arc-curved)"),
-    ("stance_B.toml", _a(1, 'workpiece = "butt-straight"', 'workpiece = "tee"'),
-     "toi[1].workpiece: 'tee' is not one of butt-straight, fillet-L, arc-curved"),
+    ("stance_B.toml", _a(0, 'workpiece = "butt_straight"\n', ""),
+     "toi[0].workpiece: required when task is 'welding' (one of butt_straight, fillet_l, "
+     "arc_curved)"),
+    ("stance_B.toml", _a(1, 'workpiece = "butt_straight"', 'workpiece = "tee"'),
+     "toi[1].workpiece: 'tee' is not one of butt_straight, fillet_l, arc_curved"),
     ("stance_B.toml", _a(1, 'scene = "welding"', 'scene = "balance"'),
      "toi[1].scene: 'balance' cannot host task 'welding' (use scene 'welding')"),
-    ("stance_A.toml", _a(0, 'task = "none"', 'task = "none"\nworkpiece = "fillet-L"'),
-     "toi[0].workpiece: 'fillet-L' given but task is 'none' (a workpiece is only used when "
+    ("stance_A.toml", _a(0, 'task = "none"', 'task = "none"\nworkpiece = "fillet_l"'),
+     "toi[0].workpiece: 'fillet_l' given but task is 'none' (a workpiece is only used when "
      "task is 'welding')"),
     ("stance_A.toml", _a(0, 'case = "LE"\n', ""), "toi[0].case: required key is missing"),
     ("stance_A.toml", _a(0, '"vr"]', '"vr", "eeg"]'),
@@ -379,7 +379,7 @@ def test_schedule_json_round_trip() -> None:
     assert Schedule.from_json(s.to_json()) == s
     assert Schedule.from_dict(s.to_dict()) == s
     welding = [t for t in data["trials"] if t["task"] == "welding"]
-    assert {t["workpiece"] for t in welding} == {"butt-straight"}
+    assert {t["workpiece"] for t in welding} == {"butt_straight"}
 
 
 @pytest.mark.parametrize(("mutate", "message"), [
