@@ -183,6 +183,29 @@ class SimulatedSubject:
         r[-1] = distance_on_top
         return r @ chain.T
 
+    # ------------------------------------------------------------------ condition
+    def set_condition(self, toi: int, exo_on: bool) -> None:
+        """Switch to another TOI's controller and exoskeleton setting, keeping the body state.
+
+        The dry-run rig calls this when the VR scene and the exoskeleton mode change, so the
+        simulated subject behaves like a person under the new condition.
+        """
+        cfg = self.config
+        if cfg.controller is not None:
+            params = cfg.controller
+        elif cfg.gait == "stance":
+            params = TABLE6_STANCE.get(toi, TABLE6_STANCE[1])
+        else:
+            params = KNEELING_CONTROLLERS.get(toi, KNEELING_CONTROLLERS[1])
+        design_exo = self.exo_law if (exo_on and cfg.subject_adapts) else None
+        state = self.sagittal.x.copy()
+        self.sagittal = _PlaneModel(self.sagittal_body, paper_R(params.alpha, params.beta),
+                                    design_exo, cfg.dt_s)
+        self.sagittal.x[:] = state
+        self.params = params
+        self._sigma = np.asarray(params.sigma, dtype=float) * cfg.noise_scale_nm
+        cfg.toi, cfg.exo_on = toi, exo_on
+
     # ------------------------------------------------------------------ events
     def step_off(self) -> None:
         """The subject steps off the plate: no load until :meth:`step_on`."""
