@@ -12,6 +12,7 @@ import click
 
 from runtime.commands import ExolabGroup
 from runtime.commands.analysis import ANALYSIS_GROUPS
+from runtime.commands.devices import DEVICE_GROUPS
 from runtime.commands.protocol import PROTOCOL_GROUPS
 
 
@@ -28,7 +29,7 @@ def cli() -> None:
     """exolab: experiment runtime and replayer for exoskeleton-assisted balance studies."""
 
 
-for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS):
+for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS, *DEVICE_GROUPS):
     cli.add_command(_group)
 
 
