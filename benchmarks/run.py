@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -24,6 +25,7 @@ import numpy as np
 
 REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "data"
 MATLAB_REPORTED_FIT_S = 30 * 60.0  # "over 30 min" for the same grid in MATLAB
+DEVICE_SOAK_S = float(os.environ.get("EXOLAB_BENCH_SOAK_S", "60"))
 
 
 @dataclass
@@ -170,6 +172,18 @@ def bench_devices() -> list[Figure]:
     if hasattr(device_bench, "bench_beat_detection"):
         figures.append(Figure("Beat detection, 1 h of 500 Hz PPG",
                               device_bench.bench_beat_detection(), "s", 1.0, "lower"))
+    from devices.exo.bench import bench_twin_loop
+    from devices.forceplate.bench import bench_twin_driver
+
+    loop = bench_twin_loop(duration_s=DEVICE_SOAK_S)
+    figures.append(Figure(f"Exoskeleton twin loop 500 Hz, p99 period error ({DEVICE_SOAK_S:g} s)",
+                          loop["p99_ms"], "ms", 1.0, "lower",
+                          f"max {loop['max_ms']:.1f} ms, missed {loop['missed_ticks']} ticks"))
+    plate = bench_twin_driver(rate_hz=1000, duration_s=DEVICE_SOAK_S)
+    figures.append(Figure(f"Force plate twin -> driver 1000 Hz, {DEVICE_SOAK_S:g} s: drops",
+                          plate["drops"], "frames", 0, "lower",
+                          f"{plate['frames_received']} received, {plate['gaps']} gaps, max "
+                          f"latency {plate['max_latency_ms']:.1f} ms"))
     return figures
 
 
