@@ -73,11 +73,12 @@ class ScaledClock:
     skipped samples in a burst.
     """
 
-    def __init__(self, speed: float = 1.0, *, start_ns: int | None = None) -> None:
+    def __init__(self, speed: float = 1.0, *, start_ns: int | None = None,
+                 monotonic0_ns: int | None = None) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be positive, got {speed}")
         self.speed = float(speed)
-        self._mono0 = time.monotonic_ns()
+        self._mono0 = time.monotonic_ns() if monotonic0_ns is None else int(monotonic0_ns)
         self._t0 = time.time_ns() if start_ns is None else int(start_ns)
         self._skipped = 0
         self.epoch = 0
@@ -96,6 +97,18 @@ class ScaledClock:
                 self._cond.wait(timeout=remaining / self.speed / 1e9)
                 if self.epoch != epoch:
                     return
+
+    def spec(self) -> dict[str, float | int]:
+        """What another process needs to run the same clock (CLOCK_MONOTONIC is system-wide)."""
+        return {"speed": self.speed, "start_ns": self._t0, "monotonic0_ns": self._mono0,
+                "skipped_ns": self._skipped}
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> ScaledClock:
+        clock = cls(float(spec["speed"]), start_ns=int(spec["start_ns"]),
+                    monotonic0_ns=int(spec["monotonic0_ns"]))
+        clock._skipped = int(spec.get("skipped_ns", 0))
+        return clock
 
     def skip(self, duration_ns: int) -> None:
         """Advance simulated time by ``duration_ns`` at once."""

@@ -162,7 +162,7 @@ class Bus:
             for sink in list(self._sinks):
                 try:
                     sink(message)
-                except Exception:  # noqa: BLE001 - a failing sink must not stop the others
+                except Exception:
                     self.bad += 1
 
     def _decode(self, recv_ns: int, key: str, body: bytes) -> BusMessage | None:

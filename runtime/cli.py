@@ -14,6 +14,7 @@ from runtime.commands import ExolabGroup
 from runtime.commands.analysis import ANALYSIS_GROUPS
 from runtime.commands.devices import DEVICE_GROUPS
 from runtime.commands.protocol import PROTOCOL_GROUPS
+from runtime.commands.run import RUN_GROUPS
 
 
 def _version() -> str:
@@ -29,7 +30,7 @@ def cli() -> None:
     """exolab: experiment runtime and replayer for exoskeleton-assisted balance studies."""
 
 
-for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS, *DEVICE_GROUPS):
+for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS, *DEVICE_GROUPS, *RUN_GROUPS):
     cli.add_command(_group)
 
 

@@ -17,7 +17,8 @@ Exoskeleton safety: after every trial, and on every pause, abort, exception or e
 engine commands zero torque (``DeviceControl.exo_zero``), in a ``finally``.
 
 Time: the engine waits on the shared clock. With ``skip_idle`` (``--speed max``) countdowns and
-rests are skipped on the clock instead of waited out.
+rests are compressed to ``idle_cap_s`` (1 s of clock time): the clock never jumps, so device
+streams and watchdogs stay continuous; the markers keep the planned durations.
 """
 
 from __future__ import annotations
@@ -138,6 +139,7 @@ class Engine:
         self.progress = progress or SessionProgress()
         self.on_state = on_state
         self.preflight_devices = tuple(preflight_devices or ())
+        self.idle_cap_s = 1.0
         self.events: queue.Queue[Event] = queue.Queue()
         self.state = State.IDLE
         self.current: ScheduledTrial | None = None
@@ -174,9 +176,10 @@ class Engine:
         Notes are marked and do not interrupt. With ``idle`` and ``skip_idle`` the clock skips
         the remaining time instead.
         """
-        if idle and self.skip_idle and hasattr(self.clock, "skip"):
-            self.clock.skip(int(duration_s * 1e9))
-            return None
+        if idle and self.skip_idle:
+            # compress idle time instead of jumping the clock: devices keep streaming and
+            # their watchdogs never see a gap
+            duration_s = min(duration_s, self.idle_cap_s)
         end = self.clock.now_ns() + int(duration_s * 1e9)
         speed = float(getattr(self.clock, "speed", 1.0))
         while True:
@@ -309,7 +312,8 @@ class Engine:
             self._set_state(State.ABORTED)
             self._mark("abort", reason=event.reason, source=event.source, trial=None)
             raise SessionAbortedError("session aborted during a rest")
-        self._mark("rest_stop", after=trial.index, skipped=skipped)
+        self._mark("rest_stop", after=trial.index, skipped=skipped,
+                   compressed=self.skip_idle and trial.rest_after_s > self.idle_cap_s)
 
 
 def wall_clock_ns() -> int:

@@ -68,6 +68,7 @@ class SafetyMonitor:
     clock: Any
     config: SafetyConfig = field(default_factory=SafetyConfig)
     notify: Callable[[SafetyEvent], None] | None = None
+    clear_exo_fault: Callable[[], bool] | None = None  # unattended: try to clear a latch
     active: dict[str, str] = field(default_factory=dict)
     events: list[SafetyEvent] = field(default_factory=list)
     armed: bool = False
@@ -158,11 +159,23 @@ class SafetyMonitor:
             self.resume(f"{cause} cleared")
 
     def _watch(self) -> None:
+        next_clear = 0
         while not self._stop.is_set():
             speed = float(getattr(self.clock, "speed", 1.0))
             time.sleep(min(0.02, self.config.silence_s / speed / 5))
             now = self.clock.now_ns()
             limit = int(self.config.silence_s * 1e9)
+            if ("exo_fault" in self.active and self.clear_exo_fault is not None
+                    and now >= next_clear):
+                next_clear = now + int(1e9)  # at most once a second of clock time
+                try:
+                    cleared = self.clear_exo_fault()
+                except Exception:
+                    cleared = False
+                if cleared:
+                    with self._lock:
+                        if "exo_fault" in self.active:
+                            self._clear("exo_fault", now)
             with self._lock:
                 if not self.armed:
                     continue

@@ -36,8 +36,23 @@ enable false) works in every state, is idempotent and never raises; :meth:`~ExoD
 
 Time stamps: ``log_time`` is the host clock at reception. The protocol carries no controller
 clock (its 8-byte frames are full), so ``publish_time`` is the frame's bus time stamp (kernel
-receive time on socketcan, send time on ``virtual``) mapped onto the host clock, or the log
-time when the bus gives none or an implausible one.
+receive time on socketcan, send time on ``virtual``) mapped onto the host clock (the log time
+minus the frame's real age times the clock's ``speed``), or the log time when the bus gives
+none or an implausible one.
+
+Clocks
+------
+The safety timings are all on the driver's clock (``clock``: in a dry run the
+:class:`~devices.core.ScaledClock` shared with the controller twin, whose watchdog measures
+the heartbeat age on the same clock): the heartbeat period (``1 / heartbeat_hz`` of clock
+time, so ``heartbeat_hz * speed`` per real second), the controller-silence timeout
+(``silence_timeout_s``, from the clock time of the last controller frame), the hold of the
+torque monitor after the limit is lowered and every sample stamp. A clock
+:meth:`~devices.core.ScaledClock.skip` (an idle jump) is not controller silence. Waits of the
+host's own bookkeeping are real time (``time.monotonic``): the acknowledgement and connect
+timeouts (``ack_timeout_s``, ``connect_timeout_s``), the heartbeat thread's sleeps (in real
+seconds, the clock period divided by ``speed``) and the retry of a failed bus rebuild
+(0.5 s).
 """
 
 from __future__ import annotations
@@ -251,7 +266,8 @@ class ExoDriver(Driver):
         self._consecutive_tx_errors = 0
         self._link_down_since: float | None = None
         self._counter_lock = threading.Lock()
-        self._wall_offset_ns = 0
+        self._speed = float(getattr(self.clock, "speed", 1.0)) or 1.0
+        self._epoch = getattr(self.clock, "epoch", 0)
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -301,7 +317,7 @@ class ExoDriver(Driver):
         self._controller_silent = False
         self._open()
         self._last_rx_ns = self.clock.now_ns()
-        self._wall_offset_ns = self.clock.now_ns() - time.time_ns()
+        self._epoch = getattr(self.clock, "epoch", 0)
         self._hb_stop.clear()
         self._hb_thread = threading.Thread(target=self._heartbeat_loop,
                                            name=f"exo-heartbeat-{self.name}", daemon=True)
@@ -389,7 +405,9 @@ class ExoDriver(Driver):
         return self._hb_paused.is_set()
 
     def _heartbeat_loop(self) -> None:
-        period = 1.0 / self.heartbeat_hz
+        # The heartbeat rate is in the clock's time (a dry run at --speed N beats N x faster in
+        # real time), because the controller's watchdog measures heartbeat age on that clock.
+        period = 1.0 / (self.heartbeat_hz * self._speed)
         start = time.monotonic()
         k = 0
         while not self._hb_stop.is_set():
@@ -428,8 +446,17 @@ class ExoDriver(Driver):
     def _check_silence(self) -> None:
         """No frame from the controller for ``silence_timeout_s``: the host is blind, so it
         sends zero torque and withholds its heartbeat (the controller's watchdog then zeroes
-        the torque even if it missed the command) until the controller is heard again."""
-        silent_s = (self.clock.now_ns() - self._last_rx_ns) / 1e9
+        the torque even if it missed the command) until the controller is heard again.
+
+        Measured on the driver's clock (the clock time of the last controller frame); a
+        clock skip restarts the measurement unless the controller is already silent."""
+        now = self.clock.now_ns()
+        epoch = getattr(self.clock, "epoch", 0)
+        if epoch != self._epoch:
+            self._epoch = epoch
+            if not self._controller_silent:
+                self._last_rx_ns = max(self._last_rx_ns, now)
+        silent_s = (now - self._last_rx_ns) / 1e9
         if not self._controller_silent and silent_s > self.silence_timeout_s:
             self._controller_silent = True
             reason = f"no frame from the controller for {silent_s * 1e3:.0f} ms"
@@ -492,27 +519,29 @@ class ExoDriver(Driver):
     def _on_frame(self, msg: can.Message) -> None:
         now = self.clock.now_ns()
         result = self._decoder.decode_message(msg)
-        if isinstance(result, DecodeError):
-            if result.kind not in ("unknown_id", "extended_id", "remote_frame"):
-                self.stats.bad_frames += 1
-            return
-        if isinstance(result, ControllerStatus | FaultReport | LegTelemetry):
+        kind = type(result)  # the decoder returns these exact classes
+        if kind is LegTelemetry:
             self._last_rx_ns = now
-        if isinstance(result, ControllerStatus):
-            with self._cond:
-                self._status = result
-                self._status_seq += 1
-                self._cond.notify_all()
-        elif isinstance(result, FaultReport):
-            self._fault_report = result
-        elif isinstance(result, LegTelemetry):
             limit = self._torque_limit
             previous, until_ns = self._monitor_hold
             if now < until_ns:  # a lowered limit: the measured torque takes a moment to follow
                 limit = max(limit, previous)
-            trip = self.limits.telemetry_violation(result, limit)
+            trip = self.limits.telemetry_violation(result, limit)  # type: ignore[arg-type]
             if trip is not None and self._safety_trip is None:
                 self._safety_trip = trip
+        elif kind is ControllerStatus:
+            self._last_rx_ns = now
+            with self._cond:
+                self._status = result  # type: ignore[assignment]
+                self._status_seq += 1
+                self._cond.notify_all()
+        elif kind is FaultReport:
+            self._last_rx_ns = now
+            self._fault_report = result  # type: ignore[assignment]
+        elif kind is DecodeError:
+            if result.kind not in ("unknown_id", "extended_id", "remote_frame"):  # type: ignore[union-attr]
+                self.stats.bad_frames += 1
+            return
         else:  # our own frames echoed by the bus, or another host: not streamed
             return
         if self._running.is_set():
@@ -524,10 +553,10 @@ class ExoDriver(Driver):
         if isinstance(msg, FaultReport):
             data["source"] = "controller"
         publish = now
-        if bus_time_s:
-            mapped = int(bus_time_s * 1e9) + self._wall_offset_ns
-            if abs(mapped - now) < 1_000_000_000:
-                publish = mapped
+        if bus_time_s:  # its real age, in clock time
+            age_s = time.time() - bus_time_s
+            if 0.0 <= age_s < 1.0:
+                publish = now - int(age_s * self._speed * 1e9)
         self.emit(stream, data, counter=msg.counter, device_time_ns=publish, log_time_ns=now)
 
     def emit(self, stream: str, data: dict[str, Any], *, counter: int | None = None,
@@ -677,8 +706,10 @@ class ExoDriver(Driver):
         with self._cmd_lock:
             status0 = self._require_status()
             self.limits.check_torque_limit(float(torque_nm))
-            self._monitor_hold = (self._torque_limit,
-                                  self.clock.now_ns() + int(self.ack_timeout_s * 1e9) + 100_000_000)
+            # the acknowledgement may take ack_timeout_s of real time; the torque then needs
+            # clock time to come down (100 ms covers the motor lag many times over)
+            self._monitor_hold = (self._torque_limit, self.clock.now_ns() + 100_000_000
+                                  + int(self.ack_timeout_s * self._speed * 1e9))
             self._torque_limit = float(torque_nm)
             enabled = status0 is not None and status0.state == ControllerState.ENABLED
             mode = status0.mode if (status0 is not None and enabled) else Mode.OFF
