@@ -37,3 +37,7 @@ for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS, *DEVICE_GROUPS, *RUN_GROUPS):
 def main() -> None:
     """Console entry point (``exolab``); exits with 2 and one error line on bad input."""
     cli.main(prog_name="exolab")
+
+
+if __name__ == "__main__":
+    main()

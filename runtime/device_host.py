@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import signal
 import sys
 import threading
@@ -92,6 +93,18 @@ def serve(config_path: Path | None, *, twin: bool, port: int, clock_spec: dict |
             rig.stop()
 
 
+def _exit_with_parent(stop: threading.Event) -> None:
+    """Stop (zero torque, close) when the runtime that started us dies, even by kill -9."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while not stop.wait(0.2):
+            if os.getppid() != parent:
+                stop.set()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _print_json(info: dict[str, Any]) -> None:
     sys.stdout.write(json.dumps(info) + "\n")
     sys.stdout.flush()
@@ -109,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    _exit_with_parent(stop)
     serve(args.config, twin=args.twin, port=args.port,
           clock_spec=json.loads(args.clock) if args.clock else None, gait=args.gait,
           seed=args.seed, stop=stop)

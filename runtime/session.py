@@ -55,7 +55,7 @@ from .recorder import SessionRecorder
 from .safety import SafetyConfig, SafetyMonitor
 from .services import DeviceService, ExoService
 
-MAX_SPEED = 4.0
+MAX_SPEED = float(os.environ.get("EXOLAB_MAX_SPEED", "4"))
 """Simulated-time factor of ``--speed max`` (idle waits are skipped on top)."""
 
 
@@ -198,7 +198,14 @@ def run_session(options: RunOptions) -> SessionResult:
         progress = SessionProgress()
     letters = tuple(p.letter for p in schedule.protocols)
     settings, protocol_files = _settings(schedule.gait, letters)
-    clock, skip_idle = _clock(options.speed)
+    speed = options.speed
+    if old is not None:
+        meta = old.metadata.get("session", {})
+        if speed is None:  # resume at the recorded speed
+            recorded = meta.get("speed", "1")
+            speed = recorded if recorded == "max" else float(recorded)
+        options.twin = options.twin or meta.get("twin") == "true"
+    clock, skip_idle = _clock(1.0 if speed is None else speed)
     rig_config: RigConfig = load_config(options.config)
     if options.twin:
         rig_config = rig_config.with_kind("twin")
@@ -258,7 +265,7 @@ def run_session(options: RunOptions) -> SessionResult:
         recorder.start({
             "subject": schedule.subject, "gait": schedule.gait, "protocols": ",".join(letters),
             "seed": schedule.seed, "schedule": json.dumps(schedule.to_dict()),
-            "software": _versions(), "speed": str(options.speed), "twin": options.twin,
+            "software": _versions(), "speed": str(speed), "twin": options.twin,
             "config": {n: {"family": d.family, "kind": d.kind, **d.options}
                        for n, d in rig_config.devices.items()},
             "resumed_from": str(options.resume) if options.resume else "",

@@ -27,8 +27,9 @@ def _speed(value: str) -> float | str:
               show_default=True)
 @click.option("--protocols", default="A,B", show_default=True, help="protocol letters in order")
 @click.option("--twin", is_flag=True, help="run on simulated devices (dry run)")
-@click.option("--speed", default="1", show_default=True,
-              help="simulated time factor N, or 'max' (twins only)")
+@click.option("--speed", default=None,
+              help="simulated time factor N, or 'max' (twins only); default 1, or the "
+              "recorded speed with --resume")
 @click.option("--seed", type=int, default=None, help="randomisation seed (recorded)")
 @click.option("--yes", is_flag=True, help="unattended: no prompts; resume after a safety "
               "pause once its cause has cleared")
@@ -51,14 +52,14 @@ def run(subject: str | None, gait: str, protocols: str, twin: bool, speed: str,
 
     if resume is None and not subject:
         raise InputError("--subject is required (or --resume FILE)")
-    parsed_speed = _speed(speed)
-    if parsed_speed != 1.0 and not twin and resume is None:
+    parsed_speed = _speed(speed) if speed is not None else (None if resume else 1.0)
+    if parsed_speed not in (None, 1.0) and not twin and resume is None:
         raise InputError("--speed other than 1 needs --twin (real devices run in real time)")
     if not yes and resume is None:
         click.confirm(f"start the session of {subject} ({gait}, protocols {protocols})?",
                       default=True, abort=True)
     options = RunOptions(subject=subject or "S01", gait=gait, protocols=protocols,
-                         twin=twin or resume is not None, speed=parsed_speed, seed=seed, yes=yes,
+                         twin=twin, speed=parsed_speed, seed=seed, yes=yes,
                          out=out, config=config_path, resume=resume, trial_seconds=trial_seconds,
                          heart_rate_ceiling_bpm=hr_ceiling, echo=main_echo)
     try:
