@@ -217,5 +217,66 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+
+def bench_recorder_realtime() -> list[Figure]:
+    """Real time, force plate at 1000 Hz and every other twin streaming, for RECORDER_SOAK_S.
+
+    The device services run in their own process (as on a rig); this process is the
+    recorder: Zenoh subscription, decoding, the MCAP writer thread. Its CPU is this process's
+    CPU time over the soak. Latency: each message's log time (the driver's host receive time)
+    to the moment its chunk was flushed to the file.
+    """
+    import statistics as st
+    import tempfile
+    import time as _time
+
+    import runtime.session as session_mod
+    from devices.core import ScaledClock
+    from protocols.schedule import subject_schedule
+    from runtime.bus import Bus
+    from runtime.recorder import SessionRecorder
+    from runtime.session import RunOptions
+
+    soak = float(os.environ.get("EXOLAB_BENCH_RECORDER_S", "600"))
+    clock = ScaledClock(1.0)
+    schedule = subject_schedule("S01", "stance", "A", seed=1)
+    proc, info = session_mod._start_device_process(RunOptions(twin=True), clock, schedule)
+    try:
+        bus = Bus(connect=[info["port"], info["vr_port"]], clock=clock)
+        path = Path(tempfile.mkdtemp()) / "bench.mcap"
+        rec = SessionRecorder(path, clock=clock.now_ns, flush_interval_s=0.025)
+        rec.start({"bench": True})
+        rec.track_latency()
+        bus.add_sink(lambda m: rec.write_raw(m.topic, m.payload, log_time_ns=m.log_time_ns,
+                                             publish_time_ns=m.publish_time_ns))
+        _time.sleep(2.0)
+        c0 = os.times()
+        t0 = _time.monotonic()
+        n0 = bus.received
+        rec.stats.write_latency_ns.clear()
+        _time.sleep(soak)
+        c1 = os.times()
+        wall = _time.monotonic() - t0
+        received = bus.received - n0
+        lat = sorted(rec.stats.write_latency_ns)
+        bus.close()
+        rec.close()
+    finally:
+        session_mod._stop_device_process(proc)
+    cpu = (c1.user + c1.system - c0.user - c0.system) / wall * 100
+    drops = sum(c.dropped for c in rec.stats.topics.values()) + bus.dropped
+    p99 = lat[int(0.99 * (len(lat) - 1))] / 1e6 if lat else float("nan")
+    return [
+        Figure(f"Recorder CPU, real time, all streams ({soak:g} s, {received / wall:.0f} msg/s)",
+               cpu, "% core", 25.0, "lower"),
+        Figure("Sample-to-disk latency p99 (log time -> chunk flushed)", p99, "ms", 50.0,
+               "lower", f"median {st.median(lat) / 1e6 if lat else float('nan'):.1f} ms"),
+        Figure("Recorder drops over the soak", drops, "msgs", 0, "lower"),
+    ]
+
+
+BENCHMARKS.append(bench_recorder_realtime)
+
+
 if __name__ == "__main__":
     raise SystemExit(main())

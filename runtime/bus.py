@@ -1,11 +1,13 @@
 """The runtime's Zenoh bus: publish device samples, dispatch everything received, commands.
 
-Wire format of a device sample on ``exolab/<rig>/<device>/<stream>`` (JSON)::
-
-    {"t": log_time_ns, "p": publish_time_ns, "c": counter_or_null, "d": {...payload...}}
+Wire format of a device sample on ``exolab/<rig>/<device>/<stream>``: the payload is the
+sample's JSON object (its device counter included as ``counter``), and the Zenoh *attachment*
+carries the times, 16 bytes little-endian ``<q log_time_ns><q publish_time_ns>``. The
+recorder writes the payload bytes as they are (no decode and re-encode); consumers that need
+the values decode them lazily (:attr:`BusMessage.data`).
 
 Messages of peers that speak a contract of their own (the VR scene, see ``scenes_spec.vr``)
-are plain JSON objects; the bus stamps them with the host receive time and takes
+have no attachment; the bus stamps them with the host receive time and takes
 ``device_time_ns`` (when present) as the publish time.
 
 Never block in a Zenoh callback: the subscriber callback only enqueues the raw bytes; one
@@ -17,7 +19,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import queue
+import struct
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -44,20 +48,33 @@ from scenes_spec.keys import (
 )
 
 
-@dataclass(frozen=True)
 class BusMessage:
-    """One message received from the bus, decoded."""
+    """One message received from the bus; the JSON payload is decoded on first use."""
 
-    device: str
-    stream: str
-    log_time_ns: int
-    publish_time_ns: int
-    counter: int | None
-    data: dict[str, Any]
+    __slots__ = ("_data", "device", "log_time_ns", "payload", "publish_time_ns", "stream",
+                 "topic")
+
+    def __init__(self, device: str, stream: str, log_time_ns: int, publish_time_ns: int,
+                 payload: bytes, data: dict[str, Any] | None = None) -> None:
+        self.device = device
+        self.stream = stream
+        self.topic = f"/{device}/{stream}"
+        self.log_time_ns = log_time_ns
+        self.publish_time_ns = publish_time_ns
+        self.payload = payload
+        self._data = data
 
     @property
-    def topic(self) -> str:
-        return f"/{self.device}/{self.stream}"
+    def data(self) -> dict[str, Any]:
+        if self._data is None:
+            obj = json.loads(self.payload)
+            self._data = obj if isinstance(obj, dict) else {"value": obj}
+        return self._data
+
+    @property
+    def counter(self) -> int | None:
+        value = self.data.get("counter")
+        return value if isinstance(value, int) else None
 
 
 BusSink = Callable[[BusMessage], None]
@@ -123,10 +140,14 @@ class Bus:
                 counter: int | None = None) -> None:
         """Publish one payload in the envelope format."""
         t = self.clock.now_ns() if log_time_ns is None else int(log_time_ns)
-        envelope = {"t": t, "p": int(publish_time_ns) if publish_time_ns else t, "c": counter,
-                    "d": data}
-        body = json.dumps(envelope, separators=(",", ":"), default=_default).encode()
-        self._publisher(stream_key(device, stream, self.rig)).put(body)
+        p = int(publish_time_ns) if publish_time_ns else t
+        if counter is not None and "counter" not in data:
+            data = {**data, "counter": counter}
+        body = json.dumps(data, separators=(",", ":"), default=_default,
+                          allow_nan=False).encode() if _finite_ok(data) else json.dumps(
+            _finite(data), separators=(",", ":"), default=_default).encode()
+        self._publisher(stream_key(device, stream, self.rig)).put(
+            body, attachment=_TIMES.pack(t, p))
         self.published += 1
 
     # ------------------------------------------------------------------ receiving
@@ -142,9 +163,11 @@ class Bus:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh callback: enqueue only.
+        attachment = sample.attachment
         try:
             self._queue.put_nowait((self.clock.now_ns(), str(sample.key_expr),
-                                    sample.payload.to_bytes()))
+                                    sample.payload.to_bytes(),
+                                    attachment.to_bytes() if attachment is not None else None))
         except queue.Full:
             self.dropped += 1
 
@@ -153,8 +176,8 @@ class Bus:
             item = self._queue.get()
             if item is None:
                 return
-            recv_ns, key, body = item
-            message = self._decode(recv_ns, key, body)
+            recv_ns, key, body, times = item
+            message = self._decode(recv_ns, key, body, times)
             if message is None:
                 self.bad += 1
                 continue
@@ -165,23 +188,24 @@ class Bus:
                 except Exception:
                     self.bad += 1
 
-    def _decode(self, recv_ns: int, key: str, body: bytes) -> BusMessage | None:
+    def _decode(self, recv_ns: int, key: str, body: bytes,
+                times: bytes | None) -> BusMessage | None:
         rest = key[self._prefix_len:]
         device, _, stream = rest.partition("/")
-        if not device or not stream or "/" in stream:
+        if not device or not stream or "/" in stream or not body:
             return None
-        try:
+        if times is not None and len(times) == _TIMES.size:
+            t, p = _TIMES.unpack(times)
+            return BusMessage(device, stream, t, p, body)
+        try:  # a contract peer (no attachment): stamp on receipt
             obj = json.loads(body)
         except (ValueError, UnicodeDecodeError):
             return None
         if not isinstance(obj, dict):
             return None
-        if "d" in obj and "t" in obj and isinstance(obj["d"], dict):
-            return BusMessage(device, stream, int(obj["t"]), int(obj.get("p") or obj["t"]),
-                              obj.get("c"), obj["d"])
         publish = obj.get("device_time_ns")
-        return BusMessage(device, stream, recv_ns, int(publish) if publish else recv_ns,
-                          obj.get("counter"), obj)
+        return BusMessage(device, stream, recv_ns, int(publish) if publish else recv_ns, body,
+                          obj)
 
     def wait_idle(self, timeout_s: float = 2.0) -> None:
         """Wait until the dispatcher has handled everything received so far."""
@@ -243,6 +267,23 @@ class Bus:
         self._publishers.clear()
         with contextlib.suppress(Exception):
             self.session.close()
+
+
+_TIMES = struct.Struct("<qq")
+
+
+def _finite_ok(data: Mapping[str, Any]) -> bool:
+    return all(not (isinstance(v, float) and not math.isfinite(v)) for v in data.values())
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 def _default(value: Any) -> Any:

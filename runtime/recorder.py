@@ -5,9 +5,11 @@ Design (the lessons of peer recorders, see docs/decisions.md D14):
 - **One writer thread** owns the ``mcap.Writer``; producers (driver threads, Zenoh callbacks,
   the engine) only put records on a bounded queue and never block: when the queue is full the
   record is dropped and counted per topic, and the counts are written to the health channel.
-- **Time-bounded chunks**: the writer closes the current chunk (``Writer.flush``) at least every
-  ``flush_interval_s`` (1 s) as well as on size, and fsyncs the file, so a crash or ``kill -9``
-  loses at most about a second of data. Chunks are zstd-compressed, with message indexes.
+- **Time-bounded chunks**: the writer closes the current chunk (``Writer.flush``) and hands
+  it to the OS at least every ``flush_interval_s`` as well as on size, so a crash or
+  ``kill -9`` of the process loses at most that much data (the session default is 50 ms:
+  the sample-to-file latency target); the file is fsynced every ``fsync_interval_s`` (1 s), the
+  bound on what a power loss can take. Chunks are zstd-compressed, with message indexes.
 - **Schemas**: every channel has a JSON Schema (``jsonschema`` encoding, JSON messages); topics
   without a registered schema get a permissive object schema named after the topic.
 - **Metadata and attachments**: a ``session`` metadata record (subject pseudonym, protocol,
@@ -90,6 +92,7 @@ class RecorderStats:
     topics: dict[str, TopicCounters] = field(default_factory=lambda: defaultdict(TopicCounters))
     flushes: int = 0
     max_queue_depth: int = 0
+    writer_cpu_s: float = 0.0
     write_latency_ns: list[int] = field(default_factory=list)
 
 
@@ -125,6 +128,7 @@ class SessionRecorder:
         health_interval_s: float = 1.0,
         clock: Any = None,
         fsync: bool = True,
+        fsync_interval_s: float = 1.0,
     ) -> None:
         self.path = Path(path)
         self.schemas = dict(schemas or {})
@@ -133,6 +137,8 @@ class SessionRecorder:
         self.health_interval_s = health_interval_s
         self.clock = clock or time.time_ns
         self.fsync = fsync
+        self.fsync_interval_s = fsync_interval_s
+        self._next_fsync = 0.0
         self.stats = RecorderStats()
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._channels: dict[str, int] = {}
@@ -187,6 +193,19 @@ class SessionRecorder:
         except ValueError:
             payload = json.dumps(_finite(message), separators=(",", ":"),
                                  default=_json_default).encode()
+        record = _Message(topic, payload, int(log_time_ns),
+                          int(publish_time_ns if publish_time_ns is not None else log_time_ns))
+        try:
+            self._queue.put_nowait(record)
+        except queue.Full:
+            with self._lock:
+                self.stats.topics[topic].dropped += 1
+            return False
+        return True
+
+    def write_raw(self, topic: str, payload: bytes, *, log_time_ns: int,
+                  publish_time_ns: int | None = None) -> bool:
+        """Queue one already-encoded JSON message (bytes); False when dropped."""
         record = _Message(topic, payload, int(log_time_ns),
                           int(publish_time_ns if publish_time_ns is not None else log_time_ns))
         try:
@@ -269,6 +288,7 @@ class SessionRecorder:
                 self._write_health()
             self._writer.finish()
             self._sync()
+            self.stats.writer_cpu_s = time.thread_time()
         except BaseException as exc:  # keep the error for close(); never kill producers
             self._error = exc
         finally:
@@ -304,17 +324,20 @@ class SessionRecorder:
     def _flush_to_disk(self, pending_latency: list[int]) -> None:
         assert self._writer is not None
         self._writer.flush()
-        self._sync()
+        self._sync(force=False)
         self.stats.flushes += 1
         if pending_latency:
             done = self.clock()
             self.stats.write_latency_ns.extend(done - t for t in pending_latency)
 
-    def _sync(self) -> None:
+    def _sync(self, force: bool = True) -> None:
+        """Flush to the OS (survives a process kill); fsync at most every fsync_interval_s."""
         if self._file is not None:
             self._file.flush()
-            if self.fsync:
+            now = time.monotonic()
+            if self.fsync and (force or now >= self._next_fsync):
                 os.fsync(self._file.fileno())
+                self._next_fsync = now + self.fsync_interval_s
 
 
 def _rate(c: TopicCounters) -> float:

@@ -115,8 +115,11 @@ class SafetyMonitor:
             silent = f"silent:{topic}"
             if silent in self.active:
                 self._clear(silent, now)
-            data = message.data
             cfg = self.config
+            if (topic != cfg.unloaded_topic and topic not in cfg.exo_fault_topics
+                    and topic not in cfg.heart_topics):
+                return  # nothing to check: do not decode the payload
+            data = message.data
             if topic == cfg.unloaded_topic and "loaded" in data:
                 if not data["loaded"]:
                     self._raise("unloaded", now, "force plate unloaded: subject stepped off")

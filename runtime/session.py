@@ -146,13 +146,13 @@ class _Status:
     def __init__(self, echo: Callable[[str], None], clock: Any) -> None:
         self.echo = echo
         self.clock = clock
-        self.latest: dict[str, dict[str, Any]] = {}
+        self.latest_raw: dict[str, BusMessage] = {}
         self.rates: dict[str, int] = {}
         self._lock = threading.Lock()
 
     def on_message(self, message: BusMessage) -> None:
         with self._lock:
-            self.latest[message.topic] = message.data
+            self.latest_raw[message.topic] = message
             self.rates[message.topic] = self.rates.get(message.topic, 0) + 1
 
     def on_state(self, state: State, trial: Any) -> None:
@@ -169,9 +169,10 @@ class _Status:
 
     def line(self) -> str:
         with self._lock:
-            wrench = self.latest.get("/forceplate/wrench", {})
-            beat = self.latest.get("/heart/beat", {})
-            exo = self.latest.get("/exo/telemetry_left", {})
+            raw = dict(self.latest_raw)
+        wrench = raw["/forceplate/wrench"].data if "/forceplate/wrench" in raw else {}
+        beat = raw["/heart/beat"].data if "/heart/beat" in raw else {}
+        exo = raw["/exo/telemetry_left"].data if "/exo/telemetry_left" in raw else {}
         cop = wrench.get("cop_x_m")
         parts = [f"COP {1e3 * cop:+.1f} mm" if isinstance(cop, float) else "COP -",
                  f"HR {beat.get('bpm', 0):.0f} bpm" if beat else "HR -",
@@ -261,7 +262,8 @@ def run_session(options: RunOptions) -> SessionResult:
             bus = Bus(connect=[vr_port] if vr_port else None, clock=clock)
 
         schemas = dict(vr_spec.mcap_schemas())
-        recorder = SessionRecorder(path, schemas=schemas, clock=clock.now_ns)
+        recorder = SessionRecorder(path, schemas=schemas, clock=clock.now_ns,
+                                   flush_interval_s=0.025)
         recorder.start({
             "subject": schedule.subject, "gait": schedule.gait, "protocols": ",".join(letters),
             "seed": schedule.seed, "schedule": json.dumps(schedule.to_dict()),
@@ -277,11 +279,8 @@ def run_session(options: RunOptions) -> SessionResult:
             _copy_old(old, recorder)
 
         def record(message: BusMessage) -> None:
-            data = message.data
-            if message.counter is not None and "counter" not in data:
-                data = {**data, "counter": message.counter}
-            recorder.write(message.topic, data, log_time_ns=message.log_time_ns,
-                           publish_time_ns=message.publish_time_ns)
+            recorder.write_raw(message.topic, message.payload, log_time_ns=message.log_time_ns,
+                               publish_time_ns=message.publish_time_ns)
             counts[message.topic] = counts.get(message.topic, 0) + 1
 
         bus.add_sink(record)
