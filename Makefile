@@ -28,7 +28,7 @@ lint: setup  ## ruff and the import contracts
 bench: setup  ## run the benchmarks and print each figure beside its target
 	$(BIN)/python -m benchmarks.run
 
-demo: setup  ## the main job (for now: analyse the shared reference data)
+demo: setup  ## the main job: a full simulated stance session, recorded and looked at
 	$(BIN)/python -m runtime.demo
 
 clean:  ## remove the venv and caches
