@@ -114,6 +114,11 @@ class TwinRig:
                     twin = build_twin(cfg, subject=source, clock=self.clock)
                 else:
                     twin = build_twin(cfg, subject=self.subject, clock=self.clock)
+                    if device.family == "exo" and plate is not None:
+                        # the plate twin owns the subject's time: the controller only reads
+                        # the knee and applies torque, under the plate's lock
+                        twin.advance_subject = False
+                        twin._subject_lock = plate.subject_lock
                 twin.start()
                 self.twins[device.name] = twin
         except Exception:
@@ -176,7 +181,7 @@ class TwinRig:
         while not self._stop.wait(0.02):
             try:
                 cond = self._current_condition()
-            except Exception:  # noqa: BLE001 - a twin mid-restart; try again next tick
+            except Exception:
                 continue
             if cond is not None and cond != self._condition:
                 self._condition = cond

@@ -21,10 +21,20 @@ ground reaction force on the subject ``grf_x/y/z`` [N], COP ``cop_x/y`` [m], che
 acceleration ``chest_acc_x/y/z`` [m/s^2] (kinematic, without gravity), trunk tilt
 ``trunk_pitch/roll`` [rad], knee angle and velocity [rad, rad/s]. When the subject has stepped
 off (:meth:`step_off`) the plate sees no load.
+
+Computation: both planes are linear time-invariant between events (the noise is held, the
+external exo torque is constant within an :meth:`SimulatedSubject.advance` call), so they are
+stacked into one block-diagonal system and every output is an affine function of state and
+input. ``advance(steps)`` splits the block at the noise-hold boundaries and computes each
+constant-input segment with one product by precomputed powers of the step matrix (about
+1 us/step for blocks of 10 steps, against 20-26 us/step stepping one step at a time; the
+outputs equal step-by-step stepping to rounding). With ``internal_exo`` (a state-dependent,
+clamped law) the subject steps one step at a time.
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -78,7 +88,7 @@ class SubjectConfig:
 
 @dataclass
 class SubjectFrame:
-    """Outputs of one block of steps; arrays of shape (steps,)."""
+    """Outputs of one block of steps; arrays of shape (steps,) (strided views of one array)."""
 
     t_ns: np.ndarray
     grf_x: np.ndarray
@@ -94,6 +104,15 @@ class SubjectFrame:
     knee_angle: np.ndarray
     knee_velocity: np.ndarray
     loaded: bool
+
+
+_OUTPUT_KEYS = ("grf_x", "grf_y", "grf_z", "cop_x", "cop_y", "chest_acc_x", "chest_acc_y",
+                "chest_acc_z", "trunk_pitch", "trunk_roll", "knee_angle", "knee_velocity")
+"""Per-step outputs in :class:`SubjectFrame` order (after ``t_ns``)."""
+_N_OUTPUTS = len(_OUTPUT_KEYS)
+_N_PLATE_OUTPUTS = 5  # grf_x .. cop_y: zero while the subject is off the plate
+_MAX_SEGMENT = 100  # longest precomputed constant-input segment, steps
+_MAX_FUSED = 16  # segments up to this long use one fused product
 
 
 class _PlaneModel:
@@ -117,7 +136,11 @@ class _PlaneModel:
         self.g = chain.gravity
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Advance one step with joint input ``u`` (noise + external torque); return (x, xdot)."""
+        """Advance one step with joint input ``u`` (noise + external torque); return (x, xdot).
+
+        The plain one-step form (a reference; :meth:`SimulatedSubject.advance` uses the stacked
+        tables of :class:`_BlockTables`).
+        """
         x = self.x
         xdot = self.A_cl @ x + self.B @ u
         self.x = self.phi @ x + self.gamma @ u
@@ -125,11 +148,19 @@ class _PlaneModel:
 
 
 class SimulatedSubject:
-    """A subject standing or kneeling on the plate, swaying in two planes (thread-unsafe)."""
+    """A subject standing or kneeling on the plate, swaying in two planes.
+
+    :meth:`advance`, :meth:`set_condition` and :meth:`step_on` hold an internal lock, so two
+    threads advancing the same subject serialise instead of corrupting its state (callers
+    that need several calls to be atomic still hold their own lock). The state arrays
+    ``sagittal.x`` and ``frontal.x`` are replaced, not overwritten, after every advance, so a
+    reader that grabbed one sees a consistent snapshot.
+    """
 
     def __init__(self, config: SubjectConfig | None = None, *, start_ns: int = 0) -> None:
         self.config = cfg = config or SubjectConfig()
         self.rng = np.random.default_rng(cfg.seed)
+        self._lock = threading.Lock()
         self.t_ns = start_ns
         self.dt_ns = int(round(cfg.dt_s * 1e9))
         self._hold_steps = max(1, int(round(cfg.noise_hold_s / cfg.dt_s)))
@@ -161,8 +192,8 @@ class SimulatedSubject:
         frontal_body = BodyModel("frontal-dip", frontal_chain, frontal.L_COM, None, 1)
         self.frontal = _PlaneModel(frontal_body, paper_R(1e6, [1.0, 1.0]), None, cfg.dt_s)
         self._sigma_frontal = np.full(2, cfg.noise_scale_nm * cfg.frontal_noise_ratio)
-        self._w = np.zeros(self.sagittal.n)
-        self._wf = np.zeros(2)
+        self._sigma_all = np.concatenate([self._sigma, self._sigma_frontal])
+        self._v = np.zeros(self.sagittal.n + 2)  # held noise: [sagittal joints; frontal]
 
         # Kneeling: the shanks and feet lie on the plate behind the knee (static load).
         if cfg.gait == "kneeling":
@@ -175,6 +206,7 @@ class SimulatedSubject:
                                             cfg.chest_fraction * top.length)
         ftop = frontal_chain.links[-1]
         self._chest_lever_f = self._lever_row(frontal_chain, cfg.chest_fraction * ftop.length)
+        self._build_tables()
 
     @staticmethod
     def _lever_row(chain: SerialChain, distance_on_top: float) -> np.ndarray:
@@ -190,6 +222,10 @@ class SimulatedSubject:
         The dry-run rig calls this when the VR scene and the exoskeleton mode change, so the
         simulated subject behaves like a person under the new condition.
         """
+        with self._lock:
+            self._set_condition(toi, exo_on)
+
+    def _set_condition(self, toi: int, exo_on: bool) -> None:
         cfg = self.config
         if cfg.controller is not None:
             params = cfg.controller
@@ -204,7 +240,9 @@ class SimulatedSubject:
         self.sagittal.x[:] = state
         self.params = params
         self._sigma = np.asarray(params.sigma, dtype=float) * cfg.noise_scale_nm
+        self._sigma_all = np.concatenate([self._sigma, self._sigma_frontal])
         cfg.toi, cfg.exo_on = toi, exo_on
+        self._build_tables()
 
     # ------------------------------------------------------------------ events
     def step_off(self) -> None:
@@ -212,9 +250,11 @@ class SimulatedSubject:
         self.loaded = False
 
     def step_on(self) -> None:
-        self.loaded = True
-        self.sagittal.x[:] = 0.0
-        self.frontal.x[:] = 0.0
+        """The subject steps back on, upright and at rest."""
+        with self._lock:
+            self.loaded = True
+            self.sagittal.x = np.zeros_like(self.sagittal.x)
+            self.frontal.x = np.zeros_like(self.frontal.x)
 
     def set_exo_torque(self, total_nm: float) -> None:
         """Torque on the knee from the exoskeleton (both legs together) [N m]."""
@@ -229,57 +269,156 @@ class SimulatedSubject:
         return float(self.sagittal.x[self.knee_index]), float(self.sagittal.x[n + self.knee_index])
 
     # ------------------------------------------------------------------ stepping
-    def advance(self, steps: int) -> SubjectFrame:
-        """Advance ``steps`` internal steps and return their outputs."""
+    def _build_tables(self) -> None:
+        """(Re)build the stacked block model (after a controller change)."""
         cfg = self.config
+        g = self.sagittal.g
+        fz_dyn = self.sagittal.mass * g
+        self._tables = _BlockTables(
+            self.sagittal, self.frontal, knee_index=self.knee_index,
+            chest_lever=self._chest_lever, chest_lever_f=self._chest_lever_f,
+            fz_dyn=fz_dyn, fz=fz_dyn + self.static_mass * g,
+            cop_x_const=cfg.ankle_x_m + (self.static_mass * g * self.static_x
+                                         - self.static_mass * g * cfg.ankle_x_m)
+            / (fz_dyn + self.static_mass * g),
+            max_segment=min(self._hold_steps, _MAX_SEGMENT))
+
+    def advance(self, steps: int) -> SubjectFrame:
+        """Advance ``steps`` internal steps and return their outputs.
+
+        The noise is held for ``noise_hold_s`` and the external exo torque is constant within
+        a call, so the block splits into segments of constant input; each segment's outputs
+        come from one product with the precomputed powers of :class:`_BlockTables` (the
+        state-dependent ``internal_exo`` law is applied step by step instead).
+        """
+        with self._lock:
+            return self._advance(int(steps))
+
+    def _advance(self, steps: int) -> SubjectFrame:
+        if steps < 0:
+            raise ValueError(f"steps must be >= 0, got {steps}")
+        cfg = self.config
+        tab = self._tables
         sag, fro = self.sagittal, self.frontal
-        n = sag.n
-        out = {k: np.empty(steps) for k in (
-            "grf_x", "grf_y", "grf_z", "cop_x", "cop_y", "chest_acc_x", "chest_acc_y",
-            "chest_acc_z", "trunk_pitch", "trunk_roll", "knee_angle", "knee_velocity")}
-        t = self.t_ns + self.dt_ns * np.arange(steps, dtype=np.int64)
-        g = sag.g
-        for i in range(steps):
-            if self._step_count % self._hold_steps == 0:
-                self._w = self.rng.standard_normal(n) * self._sigma
-                self._wf = self.rng.standard_normal(2) * self._sigma_frontal
-            self._step_count += 1
-            u = self._w.copy()
-            if self.knee_index is not None:
-                if cfg.internal_exo and cfg.exo_on:
-                    q, qd = sag.x[:n], sag.x[n:]
-                    u += self.exo_law.joint_torques(q, qd)
-                else:
-                    u[self.knee_index] += self.exo_torque_nm
-            x, xdot = sag.step(u)
-            xf, xfdot = fro.step(self._wf.copy())
-            # sagittal: -Fx = h'T q''; base torque = u_1 - K_1 x (human + device at the base)
-            minus_fx = sag.row @ xdot
-            tau_base = u[0] - sag.K[0] @ x
-            fz_dyn = sag.mass * g
-            minus_fy = fro.row @ xfdot
-            tau_base_f = self._wf[0] - fro.K[0] @ xf
-            fz = fz_dyn + self.static_mass * g
-            cop_dyn = tau_base / fz_dyn
-            out["grf_x"][i] = -minus_fx
-            out["grf_y"][i] = -minus_fy
-            out["grf_z"][i] = fz
-            out["cop_x"][i] = cfg.ankle_x_m + (fz_dyn * cop_dyn
-                                               + self.static_mass * g * self.static_x
-                                               - self.static_mass * g * cfg.ankle_x_m) / fz
-            out["cop_y"][i] = tau_base_f / fz_dyn * (fz_dyn / fz)
-            out["chest_acc_x"][i] = -(self._chest_lever @ xdot[n:])
-            out["chest_acc_y"][i] = -(self._chest_lever_f @ xfdot[2:])
-            out["chest_acc_z"][i] = 0.0
-            out["trunk_pitch"][i] = float(np.sum(x[:n]))
-            out["trunk_roll"][i] = float(np.sum(xf[:2]))
-            if self.knee_index is not None:
-                out["knee_angle"][i] = x[self.knee_index]
-                out["knee_velocity"][i] = x[n + self.knee_index]
+        n, N, nf = tab.n, tab.N, tab.nf
+        dt_ns = self.dt_ns
+        t = np.arange(self.t_ns, self.t_ns + dt_ns * steps, dt_ns, dtype=np.int64) \
+            if dt_ns > 0 else np.full(steps, self.t_ns, dtype=np.int64)
+        hold = self._hold_steps
+        c0 = self._step_count
+        # one draw per hold boundary in [c0, c0 + steps): the same stream as one call each
+        first = -(-c0 // hold) * hold
+        if first < c0 + steps:
+            draws = self.rng.standard_normal(((c0 + steps - 1 - first) // hold + 1, n + nf))
+            draws *= self._sigma_all
+        knee = self.knee_index
+        internal = knee is not None and cfg.internal_exo and cfg.exo_on
+        external = knee is not None and not internal
+        z = tab.z  # [state; input; 1]
+        z[: 2 * n] = sag.x  # (always copied in: the state may have been set from outside)
+        z[2 * n : N] = fro.x
+        v = tab.v  # view of the input: [sagittal joint input; frontal noise]
+        P = _N_OUTPUTS
+        pieces = []
+        pos = drawn = 0
+        while pos < steps:
+            phase = (c0 + pos) % hold
+            if phase == 0:
+                self._v = draws[drawn]
+                drawn += 1
+            end = min(steps, pos + hold - phase, pos + tab.max_segment)
+            length = end - pos
+            v[:] = self._v
+            if internal:
+                law, fused, u, w = self.exo_law, tab.fused[1], v[:n], self._v[:n]
+                for _ in range(length):
+                    u[:] = w + law.joint_torques(z[:n], z[n : 2 * n])
+                    r = fused @ z
+                    pieces.append(r[:P])
+                    z[:N] = r[P:]
             else:
-                out["knee_angle"][i] = out["knee_velocity"][i] = 0.0
+                if external:
+                    v[knee] += self.exo_torque_nm
+                if length < len(tab.fused):  # outputs and the next state in one product
+                    r = tab.fused[length] @ z
+                    pieces.append(r[: length * P])
+                    z[:N] = r[length * P :]
+                else:
+                    pieces.append((tab.y[:length] @ z).reshape(-1))
+                    z[:N] = tab.f[length] @ z
+            pos = end
+        # publish the new state as new arrays (readers holding the old ones see a snapshot)
+        state = z[:N].copy()
+        self.sagittal.x, self.frontal.x = state[: 2 * n], state[2 * n :]
+        self._step_count = c0 + steps
         self.t_ns = int(t[-1] + self.dt_ns) if steps else self.t_ns
+        flat = pieces[0] if len(pieces) == 1 else np.concatenate(pieces) if pieces \
+            else np.empty(0)
+        rows = flat.reshape(steps, P).T  # one strided view per output
         if not self.loaded:
-            for key in ("grf_x", "grf_y", "grf_z", "cop_x", "cop_y"):
-                out[key][:] = 0.0
-        return SubjectFrame(t_ns=t, loaded=self.loaded, **out)
+            rows[:_N_PLATE_OUTPUTS] = 0.0
+        return SubjectFrame(t, *rows, loaded=self.loaded)
+
+
+class _BlockTables:
+    """Both planes stacked into one block-diagonal LTI system, with precomputed powers.
+
+    State ``s = [x_sag (2n); x_fro (2 nf)]`` (``N``), input ``v = [u_sag (n); w_fro (nf); 1]``
+    (``M``; ``u_sag`` = noise + exo torque on the knee, the constant 1 carries the affine
+    offsets). Per step ``y_k = C s_k + D v_k`` (the twelve :data:`_OUTPUT_KEYS` of the state
+    *before* the step and its derivative) and ``s_{k+1} = Phi s_k + Gamma v_k``. While ``v``
+    is held for ``L`` steps, ``s_k = Phi^k s_0 + G_k v`` with ``G_k = sum_{j<k} Phi^j Gamma``,
+    so ``y_k = y[k] @ [s_0; v]`` with ``y[k] = [C Phi^k | C G_k + D]`` for ``k < L`` and
+    ``s_L = f[L] @ [s_0; v]`` with ``f[L] = [Phi^L | G_L]``.
+    """
+
+    def __init__(self, sag: _PlaneModel, fro: _PlaneModel, *, knee_index: int | None,
+                 chest_lever: np.ndarray, chest_lever_f: np.ndarray, fz_dyn: float,
+                 fz: float, cop_x_const: float, max_segment: int) -> None:
+        n, nf = sag.n, fro.n
+        N = 2 * n + 2 * nf
+        M = n + nf + 1
+        self.n, self.nf, self.N, self.K = n, nf, N, N + M
+        self.max_segment = max_segment = max(1, int(max_segment))
+        S, F = slice(0, 2 * n), slice(2 * n, N)  # state blocks
+        us, uf, one = slice(0, n), slice(n, n + nf), n + nf  # input blocks
+        phi = np.zeros((N, N))
+        phi[S, S], phi[F, F] = sag.phi, fro.phi
+        gamma = np.zeros((N, M))
+        gamma[S, us], gamma[F, uf] = sag.gamma, fro.gamma
+        C = np.zeros((_N_OUTPUTS, N))
+        D = np.zeros((_N_OUTPUTS, M))
+        # grf = -(h'T q''): the row times xdot = A_cl x + B u
+        C[0, S], D[0, us] = -(sag.row @ sag.A_cl), -(sag.row @ sag.B)
+        C[1, F], D[1, uf] = -(fro.row @ fro.A_cl), -(fro.row @ fro.B)
+        D[2, one] = fz
+        # COP from the base torque u_1 - K_1 x over the vertical force
+        C[3, S], D[3, 0], D[3, one] = -sag.K[0] / fz, 1.0 / fz, cop_x_const
+        scale_f = fz_dyn / fz / fz_dyn
+        C[4, F], D[4, n] = -fro.K[0] * scale_f, scale_f
+        # chest acceleration: lever times the joint accelerations (second half of xdot)
+        C[5, S] = -(chest_lever @ sag.A_cl[n:])
+        D[5, us] = -(chest_lever @ sag.B[n:])
+        C[6, F] = -(chest_lever_f @ fro.A_cl[nf:])
+        D[6, uf] = -(chest_lever_f @ fro.B[nf:])
+        C[8, :n] = 1.0
+        C[9, 2 * n : 2 * n + nf] = 1.0
+        if knee_index is not None:
+            C[10, knee_index] = 1.0
+            C[11, n + knee_index] = 1.0
+        y = np.empty((max_segment, _N_OUTPUTS, N + M))
+        f = np.empty((max_segment + 1, N, N + M))
+        power, drive = np.eye(N), np.zeros((N, M))
+        for k in range(max_segment + 1):
+            f[k, :, :N], f[k, :, N:] = power, drive
+            if k < max_segment:
+                y[k, :, :N], y[k, :, N:] = C @ power, C @ drive + D
+            power, drive = phi @ power, phi @ drive + gamma
+        self.y, self.f = y, f
+        # fused[L] = [y[0]; ...; y[L-1]; f[L]]: a short segment's outputs and end state at once
+        self.fused = [np.empty((0, N + M))] + [
+            np.vstack([y[:L].reshape(L * _N_OUTPUTS, N + M), f[L]])
+            for L in range(1, min(max_segment, _MAX_FUSED) + 1)]
+        self.z = np.zeros(N + M)  # work vector [state; input; 1]
+        self.z[-1] = 1.0
+        self.v = self.z[N : N + n + nf]

@@ -253,6 +253,61 @@ class PlateDriverBase(Driver):
                 self.deliver("wrench_100hz", {"frame_counter": counter, **_lab_fields(lab_f)},
                              counter=counter, publish_time_ns=t_ns, log_time_ns=host_ns)
 
+    def handle_data_block(self, msgs: list[DataMessage], host_ns: int) -> None:
+        """Process the DATA frames of one read, all received at ``host_ns`` (hot path).
+
+        The same samples, values and order as :meth:`handle_data` frame by frame (each
+        ``wrench`` sample followed by the ``wrench_100hz`` outputs it completes), with the
+        per-block work done once: one lock for the tare buffer, calibration and
+        decimation as arrays. Every frame of the read shares ``log_time_ns = host_ns`` (the
+        receive time); its ``publish_time_ns`` is its own device time mapped to host time.
+        """
+        if len(msgs) < 2:
+            for msg in msgs:
+                self.handle_data(msg, host_ns)
+            return
+        raws = [msg[4:10] for msg in msgs]
+        with self._raw_lock:
+            self._raw.extend(raws)
+            self._new_raw.notify_all()
+        cal = self.calibration.apply_array(raws)
+        update = self.clock_map.update
+        publish = [update(msg.timestamp_ns, host_ns) for msg in msgs]
+        self._last_data_ns = host_ns
+        decimator = self.decimator
+        outputs = (decimator.push_block([msg.counter for msg in msgs], publish, cal)
+                   if decimator is not None else [])
+        change = self.machine.on_data(host_ns)
+        if change is not None:
+            self.note_state(change, host_ns)
+        h, threshold = self.surface_offset_m, self.fz_threshold_n
+        emit = self.emit
+        next_out = outputs[0][0] if outputs else -1
+        k = 0
+        for i, (msg, row) in enumerate(zip(msgs, cal.tolist(), strict=True)):
+            lab = plate_to_lab(*row, h, threshold)
+            x, y, tz = lab.cop_x_m, lab.cop_y_m, lab.free_moment_nm
+            data = {
+                "frame_counter": msg.counter, "device_time_ns": msg.timestamp_ns,
+                "aux": msg.aux, "sync": msg.sync, "fx_plate_n": msg.fx, "fy_plate_n": msg.fy,
+                "fz_plate_n": msg.fz, "mx_plate_nm": msg.mx, "my_plate_nm": msg.my,
+                "mz_plate_nm": msg.mz, "grf_x_n": lab.grf_x_n, "grf_y_n": lab.grf_y_n,
+                "grf_z_n": lab.grf_z_n, "cop_x_m": None if x != x else x,
+                "cop_y_m": None if y != y else y, "free_moment_nm": None if tz != tz else tz,
+                "loaded": lab.loaded,
+            }
+            self.latest = data
+            emit("wrench", data, counter=msg.counter, device_time_ns=publish[i],
+                 log_time_ns=host_ns)
+            while next_out == i:
+                _, counter, t_ns, values = outputs[k]
+                k += 1
+                next_out = outputs[k][0] if k < len(outputs) else -1
+                lab_f = plate_to_lab(*values.tolist(), h, threshold)
+                self.stats_decimated.record(host_ns, counter)
+                self.deliver("wrench_100hz", {"frame_counter": counter, **_lab_fields(lab_f)},
+                             counter=counter, publish_time_ns=t_ns, log_time_ns=host_ns)
+
     # ------------------------------------------------------------------ tare
     def raw_window(self, samples: int) -> np.ndarray:
         """The last ``samples`` raw samples, shape (n, 6) (fewer if not yet received)."""

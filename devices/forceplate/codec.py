@@ -364,10 +364,15 @@ def lab_to_plate(grf_x: float | np.ndarray, grf_y: float | np.ndarray,
     ndarray, shape (..., 6)
         (Fx, Fy, Fz, Mx, My, Mz) in N and N m, plate frame.
     """
-    gx, gy, gz, x, y, tz = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (
-        grf_x, grf_y, grf_z, cop_x, cop_y, free_moment_nm)))
+    gx, gy, gz, x, y, tz = (np.asarray(v, dtype=float) for v in (
+        grf_x, grf_y, grf_z, cop_x, cop_y, free_moment_nm))
+    out = np.empty((*np.broadcast_shapes(gx.shape, gy.shape, gz.shape, x.shape, y.shape,
+                                         tz.shape), 6))
     f_x, f_y, f_z = -gx, -gy, -gz  # force on the plate, lab axes
-    m_x = y * f_z - h * f_y
-    m_y = h * f_x - x * f_z
-    m_z = x * f_y - y * f_x - tz
-    return np.stack([f_x, -f_y, -f_z, m_x, -m_y, -m_z], axis=-1)
+    out[..., 0] = f_x
+    out[..., 1] = -f_y
+    out[..., 2] = -f_z
+    out[..., 3] = y * f_z - h * f_y
+    out[..., 4] = -(h * f_x - x * f_z)
+    out[..., 5] = -(x * f_y - y * f_x - tz)
+    return out

@@ -17,6 +17,8 @@ later). This beats the SDK's own resampling, which adds delay and disables SYNC/
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy import signal
 
@@ -70,8 +72,8 @@ class FirDecimator:
         self.channels = channels
         self.max_fill = n if max_fill is None else int(max_fill)
         self._x = np.zeros((2 * n, channels))
-        self._t = np.zeros(2 * n, dtype=np.int64)
-        self._c = np.zeros(2 * n, dtype=np.int64)
+        self._t = [0] * (2 * n)  # times and counters: plain lists (cheap to update)
+        self._c = [0] * (2 * n)
         self.resets = 0
         self.filled_frames = 0
         self._reset()
@@ -134,3 +136,65 @@ class FirDecimator:
         self._write(counter, t_ns, values, out)
         self._last = (counter, t_ns, tuple(values))
         return out
+
+    def _write_many(self, counters: list[int], times: list[int], values: np.ndarray) -> None:
+        """Store consecutive samples in the ring (both halves), no outputs."""
+        n = self.numtaps
+        done, total = 0, len(counters)
+        while done < total:
+            i = self._i
+            take = min(total - done, n - i)
+            rows = slice(done, done + take)
+            self._x[i : i + take] = self._x[i + n : i + n + take] = values[rows]
+            self._t[i : i + take] = self._t[i + n : i + n + take] = times[rows]
+            self._c[i : i + take] = self._c[i + n : i + n + take] = counters[rows]
+            i += take
+            self._i = i if i < n else 0
+            done += take
+        self._count += total
+
+    def push_block(self, counters: Sequence[int], times_ns: Sequence[int],
+                   values: np.ndarray) -> list[tuple[int, int, int, np.ndarray]]:
+        """Add many samples; the same outputs as :meth:`push` sample by sample.
+
+        Returns
+        -------
+        list of (index, counter, t_ns, values)
+            ``index`` is the position in the block of the sample that completed the output.
+        """
+        m = len(counters)
+        values = np.asarray(values, dtype=float).reshape(m, self.channels)
+        last = self._last
+        consecutive = m > 0 and (last is None or (counters[0] - last[0]) % _MOD == 1)
+        if consecutive and m > 1:
+            c0 = counters[0]
+            if c0 + m <= _MOD:
+                consecutive = list(counters) == list(range(c0, c0 + m))
+            else:  # wraps inside the block
+                steps = np.diff(np.asarray(counters, dtype=np.int64)) % _MOD
+                consecutive = bool(np.all(steps == 1))
+        if not consecutive:  # gaps, repeats or restarts: the sample-by-sample path
+            out = []
+            for i in range(m):
+                out.extend((i, *item) for item in self.push(counters[i], times_ns[i],
+                                                            values[i].tolist()))
+            return out
+        n, q, delay = self.numtaps, self.q, self.delay_samples
+        first = n - self._count - 1  # the first sample whose window is full
+        triggers = [j for j in range(max(first, 0), m)
+                    if (counters[j] - delay) % _MOD % q == 0]
+        c_arr = [int(c) for c in counters]
+        t_arr = [int(t) for t in times_ns]
+        results: list[tuple[int, int, int, np.ndarray]] = []
+        pos = 0
+        for j in triggers:
+            self._write_many(c_arr[pos : j + 1], t_arr[pos : j + 1], values[pos : j + 1])
+            pos = j + 1
+            start = self._i
+            centre = start + delay
+            y = self._h @ self._x[start : start + n]
+            results.append((j, int(self._c[centre]), int(self._t[centre]), y))
+        if pos < m:
+            self._write_many(c_arr[pos:], t_arr[pos:], values[pos:])
+        self._last = (int(counters[-1]), int(times_ns[-1]), tuple(values[-1].tolist()))
+        return results

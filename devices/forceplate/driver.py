@@ -15,6 +15,14 @@ with exponential backoff (``reconnect=True``), counting ``stats.reconnects``. Fr
 meanwhile show up as counter gaps (``stats.gaps``, ``stats.missed``). Parser health
 (``bad_frames``, ``skipped_bytes``) is copied into ``stats`` after every read. Streams and
 fields: :mod:`devices.forceplate.base`.
+
+Reads and time stamps: the reader takes whatever has arrived, up to ``read_size`` (64 KiB)
+at once, parses it in one go and processes each run of DATA frames as a block
+(:meth:`~devices.forceplate.base.PlateDriverBase.handle_data_block`). Every frame of a read
+gets ``log_time_ns`` = the host receive time of that read (as before, so a bridge that sends
+several frames per write gives them the same log time; log times never decrease), and its own
+``publish_time_ns`` = its device timestamp mapped to host time
+(:class:`~devices.forceplate.timing.DeviceClockMap`), which keeps the per-frame spacing.
 """
 
 from __future__ import annotations
@@ -198,14 +206,22 @@ class ForcePlateDriver(PlateDriverBase):
         self.stats.skipped_bytes = self.parser.skipped_bytes
 
     def _dispatch(self, messages: list[Message], now: int) -> None:
+        """Handle one read's messages in stream order; runs of DATA frames as one block."""
+        data: list[DataMessage] = []
         for msg in messages:
-            if isinstance(msg, DataMessage):
-                self.handle_data(msg, now)
-            elif isinstance(msg, StatusMessage):
+            if type(msg) is DataMessage:
+                data.append(msg)
+                continue
+            if data:
+                self.handle_data_block(data, now)
+                data = []
+            if isinstance(msg, StatusMessage):
                 self.handle_status(msg.code, msg.text, msg.counter, now)
             elif isinstance(msg, HelloMessage):
                 self.handle_hello(msg, now)
             # COMMAND frames are host -> device; a device echoing them is ignored
+        if data:
+            self.handle_data_block(data, now)
 
     def _run(self) -> None:
         backlog, self._backlog = self._backlog, []

@@ -56,14 +56,22 @@ class DeviceClockMap:
     def update(self, device_ns: int, host_ns: int) -> int:
         """Feed one (device, receive) pair; return the mapped host time of ``device_ns``."""
         d = host_ns - device_ns
-        if self._running_min is not None and abs(d - self.offset_ns(device_ns)) > self.reset_ns:
-            self.resets += 1
-            self._clear()
-        if self._running_min is None or d < self._running_min:
+        running = self._running_min
+        if running is not None:
+            fit = self._fit
+            offset = (fit[1] + fit[2] * (device_ns - fit[0]) if fit is not None
+                      else float(running))
+            if abs(d - offset) > self.reset_ns:
+                self.resets += 1
+                self._clear()
+                running = None
+        changed = running is None or d < running
+        if changed:
             self._running_min = d
         if self._block_end is None:
             self._block_end = device_ns + self.block_ns
-        if self._block_min is None or d < self._block_min[1]:
+        block_min = self._block_min
+        if block_min is None or d < block_min[1]:
             self._block_min = (device_ns, d)
         if device_ns >= self._block_end:
             self._minima.append(self._block_min)
@@ -71,7 +79,10 @@ class DeviceClockMap:
             self._block_end = device_ns + self.block_ns
             if len(self._minima) >= 2:
                 self._refit()
-        mapped = int(device_ns + self.offset_ns(device_ns))
+                changed = True
+        if changed or self._fit is None:
+            offset = self.offset_ns(device_ns)
+        mapped = int(device_ns + offset)
         return mapped if mapped <= host_ns else host_ns
 
     def _refit(self) -> None:

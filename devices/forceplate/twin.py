@@ -17,8 +17,14 @@ off (:meth:`step_off`) the plate sees only offsets and noise.
 
 Timing
 ------
-Frames leave on absolute deadlines ``start + k / rate``; when the loop is late it sends every
-due frame in one batch, so the stream never drifts. The device timestamp of frame ``k`` is
+Frame ``k`` is due at ``start + k / rate`` (host clock). The twin sends in blocks of
+``send_block_s`` (default 10 ms of *clock* time, i.e. 10 frames at 1000 Hz): it wakes once
+per block deadline (the due time of the block's last frame), advances the subject once by the
+block's steps, and writes the block's frames in one ``sendall``; ``send_block_s=0`` keeps one
+write per frame. When the loop is late it sends every due frame in one batch, so the stream
+never drifts. Every frame keeps its own counter and device timestamp, so rates, counts and
+gaps do not depend on the block size; only the receive time of a block's earlier frames is up
+to one block later than their due time. The device timestamp of frame ``k`` is
 ``device_time_origin_ns + k / rate (1 + drift_ppm 1e-6)`` (clock drift against the host).
 
 Connection sequence
@@ -34,7 +40,9 @@ Faults
 :class:`~devices.core.FaultPlan`: ``dropout_prob`` (frame generated, not sent: a counter
 gap), ``corrupt_prob`` (one byte flipped: the parser counts it), ``jitter_s`` (extra send
 delay, order kept), ``disconnect_after_s`` / ``reconnect_after_s`` (drop the client once,
-refuse connections for a while), ``stuck_after_s`` (values freeze). On demand:
+refuse connections for a while), ``stuck_after_s`` (values freeze). Drops and corruption are
+drawn per frame whatever the block size; with blocks (``send_block_s`` > 0) the jitter delays
+each frame from its block's send time. On demand:
 :meth:`inject_no_data` (NO_DATA_RECEIVED and a pause), :meth:`inject_fault` /
 :meth:`clear_fault` (DEVICE_HAS_FAULTED, no data until cleared), :meth:`disconnect_client`.
 """
@@ -52,7 +60,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from devices.core import Clock, FaultPlan, Twin
-from devices.forceplate.codec import FrameParser, lab_to_plate
+from devices.forceplate.codec import FrameParser
 from devices.subject import SimulatedSubject, SubjectConfig, SubjectFrame
 from scenes_spec.forceplate_wire import (
     CHANNEL_NAMES,
@@ -113,6 +121,9 @@ class ForcePlateTwin(Twin):
         Noise and fault draws.
     truth_frames : int
         Keep the subject's values of the last ``truth_frames`` frames (for validation).
+    send_block_s : float
+        Send the frames in blocks of this much clock time, one write per block (at least
+        one frame per block); 0 sends every frame on its own deadline.
     clock : Clock, optional
         Host clock; ``faults`` : FaultPlan, optional.
     """
@@ -127,17 +138,21 @@ class ForcePlateTwin(Twin):
                  serial: str = "TWIN-FP-0001", model: str = "exolab ForcePlateTwin",
                  host: str = "127.0.0.1", port: int = 0, status_step_s: float = 0.02,
                  autozero: bool = True, autozero_s: float = 0.1, seed: int = 0,
-                 truth_frames: int = 0, clock: Clock | None = None,
-                 faults: FaultPlan | None = None) -> None:
+                 truth_frames: int = 0, send_block_s: float = 0.01,
+                 clock: Clock | None = None, faults: FaultPlan | None = None) -> None:
         super().__init__(name, clock=clock, faults=faults)
         if not 0 < rate_hz <= 1000:
             raise ValueError(f"rate_hz must lie in (0, 1000], got {rate_hz}")
         if surface_offset_m < 0:
             raise ValueError("surface_offset_m must be >= 0")
+        if not send_block_s >= 0:
+            raise ValueError(f"send_block_s must be >= 0, got {send_block_s}")
         self.subject = subject if subject is not None else SimulatedSubject(subject_config)
         self.subject_lock = threading.RLock()
         self.rate_hz = float(rate_hz)
         self.period_ns = int(round(1e9 / rate_hz))
+        self.send_block_s = float(send_block_s)
+        self.block_frames = max(1, int(round(send_block_s * 1e9)) // self.period_ns)
         self.surface_offset_m = float(surface_offset_m)
         self.noise = np.array([noise_n] * 3 + [noise_nm] * 3, dtype=float)
         self.channel_offsets = np.asarray(channel_offsets, dtype=float).reshape(6)
@@ -160,6 +175,7 @@ class ForcePlateTwin(Twin):
         self.frames_sent = 0
         self.frames_dropped = 0
         self.frames_corrupted = 0
+        self.data_writes = 0  # sendall calls carrying data frames
         self.connections = 0
         self.disconnects = 0
         # threads and sockets
@@ -173,7 +189,7 @@ class ForcePlateTwin(Twin):
         self.start_ns = 0
         self._k = 0
         self._steps_done = 0
-        self._last_wrench = np.zeros(6)
+        self._last_wrench = [0.0] * 6
         self._paused_until = 0
         self._faulted = False
         self._blackout_until = 0
@@ -292,7 +308,8 @@ class ForcePlateTwin(Twin):
     # ------------------------------------------------------------------ device thread
     def _device_loop(self) -> None:
         period = self.period_ns
-        out: deque[tuple[int, bytes]] = deque()
+        block = self.block_frames
+        out: deque[tuple[int, bytes, int]] = deque()  # (send at, bytes, frames)
         last_send_at = 0
         jitter_ns = int(self.faults.jitter_s * 1e9)
         self._ready.set()
@@ -300,16 +317,21 @@ class ForcePlateTwin(Twin):
             now = self.clock.now_ns()
             self._service(now, out)
             due = (now - self.start_ns) // period + 1
-            if due > self._k:
-                for k, frame in self._generate(self._k, due):
-                    send_at = self.start_ns + k * period
-                    if jitter_ns:
-                        send_at += int(self._fault_rng.uniform(0, jitter_ns))
-                    last_send_at = send_at = max(send_at, last_send_at)
-                    out.append((send_at, frame))
+            if due >= self._k + block:  # a whole block (or more, when late) is due
+                ks, frames = self._generate(self._k, due)
                 self._k = due
+                newest = self.start_ns + (due - 1) * period  # the block's deadline
+                if frames and jitter_ns:
+                    for k, frame in zip(ks, frames, strict=True):
+                        send_at = newest if block > 1 else self.start_ns + k * period
+                        send_at += int(self._fault_rng.uniform(0, jitter_ns))
+                        last_send_at = send_at = max(send_at, last_send_at)
+                        out.append((send_at, frame, 1))
+                elif frames:
+                    last_send_at = send_at = max(newest, last_send_at)
+                    out.append((send_at, b"".join(frames), len(frames)))
             self._flush(self.clock.now_ns(), out)
-            wake = self.start_ns + self._k * period
+            wake = self.start_ns + (self._k + block - 1) * period
             if out:
                 wake = min(wake, out[0][0])
             client = self._client
@@ -319,78 +341,101 @@ class ForcePlateTwin(Twin):
             self.clock.sleep_until(min(wake, now + _MAX_SLEEP_NS))
         self._ready.set()
 
-    def _generate(self, k0: int, k1: int) -> list[tuple[int, bytes]]:
-        """Frames ``k0 .. k1-1``: advance the subject, build, fault and encode them."""
+    def _generate(self, k0: int, k1: int) -> tuple[list[int], list[bytes]]:
+        """Frames ``k0 .. k1-1``: advance the subject, build, fault and encode them.
+
+        Returns the frame numbers and the encoded frames to send (none while nobody streams;
+        dropped frames are left out). A block is a few frames, so after the subject's step
+        the per-frame maths runs in plain Python: the same operations, in the same order, as
+        :func:`~devices.forceplate.codec.lab_to_plate` plus offsets and noise on arrays,
+        without the fixed cost of many small array operations.
+        """
         n = k1 - k0
         period = self.period_ns
-        ks = np.arange(k0, k1, dtype=np.int64)
         with self.subject_lock:
             dt = self.subject.dt_ns
-            step_idx = ks * period // dt
-            need = int(step_idx[-1]) + 1 - self._steps_done
+            need = (k1 - 1) * period // dt + 1 - self._steps_done
             if need > 0:
                 frame = self.subject.advance(need)
                 self.latest_frame = frame
-                idx = step_idx - self._steps_done
+                base = self._steps_done
                 self._steps_done += need
-                lab = (frame.grf_x[idx], frame.grf_y[idx], frame.grf_z[idx],
-                       frame.cop_x[idx], frame.cop_y[idx])
+                columns = (frame.grf_x, frame.grf_y, frame.grf_z, frame.cop_x, frame.cop_y)
+                if period == dt and k0 == base and need == n:  # one step per frame
+                    lab = [column.tolist() for column in columns]
+                else:
+                    idx = [k * period // dt - base for k in range(k0, k1)]
+                    lab = [column[idx].tolist() for column in columns]
                 if self.truth is not None:
-                    self.truth.extend(zip(ks.tolist(), *(a.tolist() for a in lab),
-                                          strict=True))
+                    self.truth.extend(zip(range(k0, k1), *lab, strict=True))
             else:  # cannot happen for rate <= 1 / dt; hold the last values
                 last = self.latest_frame
                 assert last is not None
-                lab = tuple(np.full(n, getattr(last, key)[-1]) for key in (
-                    "grf_x", "grf_y", "grf_z", "cop_x", "cop_y"))
-        wrench = lab_to_plate(*lab, h=self.surface_offset_m)
-        wrench += self.channel_offsets + self.rng.standard_normal((n, 6)) * self.noise
+                lab = [[float(getattr(last, key)[-1])] * n for key in (
+                    "grf_x", "grf_y", "grf_z", "cop_x", "cop_y")]
+        h = self.surface_offset_m
+        o0, o1, o2, o3, o4, o5 = self.channel_offsets.tolist()
+        s0, s1, s2, s3, s4, s5 = self.noise.tolist()
+        rows = []
+        for gx, gy, gz, x, y, (d0, d1, d2, d3, d4, d5) in zip(
+                *lab, self.rng.standard_normal((n, 6)).tolist(), strict=True):
+            fx, fy, fz = -gx, -gy, -gz  # force on the plate, lab axes
+            rows.append([fx + (o0 + d0 * s0), -fy + (o1 + d1 * s1), -fz + (o2 + d2 * s2),
+                         (y * fz - h * fy) + (o3 + d3 * s3),
+                         -(h * fx - x * fz) + (o4 + d4 * s4),
+                         -(x * fy - y * fx - 0.0) + (o5 + d5 * s5)])
         stuck_after = self.faults.stuck_after_s
         if stuck_after is not None:
-            t = ks * period / 1e9
-            frozen = t >= stuck_after
-            if frozen.any():
-                first = int(np.argmax(frozen))
-                hold = wrench[first - 1] if first > 0 else self._last_wrench
-                wrench[frozen] = hold
-        self._last_wrench = wrench[-1].copy()
+            hold = self._last_wrench
+            for i, k in enumerate(range(k0, k1)):
+                if k * period / 1e9 >= stuck_after:
+                    rows[i] = hold
+                hold = rows[i]
+        self._last_wrench = rows[-1]
         self.frames_generated += n
         client = self._client
         now = self.clock.now_ns()
         live = (client is not None and client.streaming and not self._faulted
                 and now >= self._paused_until)
         if not live:
-            return []
-        drop = self._fault_rng.random(n) < self.faults.dropout_prob \
-            if self.faults.dropout_prob else np.zeros(n, dtype=bool)
-        corrupt = self._fault_rng.random(n) < self.faults.corrupt_prob \
-            if self.faults.corrupt_prob else np.zeros(n, dtype=bool)
-        frames = []
-        rows = wrench.tolist()
+            return [], []
+        faults = self.faults
+        drop = self._fault_rng.random(n) < faults.dropout_prob if faults.dropout_prob else None
+        corrupt = (self._fault_rng.random(n) < faults.corrupt_prob if faults.corrupt_prob
+                   else None)
+        stamp = self.device_time_ns
+        if drop is None and corrupt is None:  # the hot path
+            return list(range(k0, k1)), [encode_data(k % COUNTER_MODULO, stamp(k), row)
+                                         for k, row in zip(range(k0, k1), rows, strict=True)]
+        kept: list[int] = []
+        frames: list[bytes] = []
         for i in range(n):
-            k = k0 + i
-            if drop[i]:
+            if drop is not None and drop[i]:
                 self.frames_dropped += 1
                 continue
-            frame = encode_data(k % COUNTER_MODULO, self.device_time_ns(k), rows[i])
-            if corrupt[i]:
+            k = k0 + i
+            frame = encode_data(k % COUNTER_MODULO, stamp(k), rows[i])
+            if corrupt is not None and corrupt[i]:
                 pos = int(self._fault_rng.integers(len(frame)))
                 flip = int(self._fault_rng.integers(1, 256))
                 frame = frame[:pos] + bytes((frame[pos] ^ flip,)) + frame[pos + 1 :]
                 self.frames_corrupted += 1
-            frames.append((k, frame))
-        return frames
+            kept.append(k)
+            frames.append(frame)
+        return kept, frames
 
-    def _flush(self, now: int, out: deque[tuple[int, bytes]]) -> None:
-        if not out:
+    def _flush(self, now: int, out: deque[tuple[int, bytes, int]]) -> None:
+        if not out or out[0][0] > now:
             return
         batch = []
         count = 0
         while out and out[0][0] <= now:
-            batch.append(out.popleft()[1])
-            count += 1
-        if batch and self._send(b"".join(batch)):
+            _, data, frames = out.popleft()
+            batch.append(data)
+            count += frames
+        if self._send(batch[0] if len(batch) == 1 else b"".join(batch)):
             self.frames_sent += count
+            self.data_writes += 1
 
     def _send(self, data: bytes) -> bool:
         client = self._client
@@ -448,9 +493,9 @@ class ForcePlateTwin(Twin):
         self._schedule(now, [Status.LOOKING_FOR_DEVICES, Status.INITIALIZING_DEVICES,
                              Status.DEVICES_READY, Status.STREAM_SUCCESSFUL])
 
-    def _service(self, now: int, out: deque[tuple[int, bytes]]) -> None:
+    def _service(self, now: int, out: deque[tuple[int, bytes, int]]) -> None:
         """New clients, scheduled disconnects, requests, commands and due statuses."""
-        while True:
+        while self._pending.queue:  # (a lock-free peek; get_nowait below is the real take)
             try:
                 sock = self._pending.get_nowait()
             except queue.Empty:
@@ -479,8 +524,8 @@ class ForcePlateTwin(Twin):
                 continue
             self._status(code, text)
 
-    def _handle_requests(self, now: int, out: deque[tuple[int, bytes]]) -> None:
-        while True:
+    def _handle_requests(self, now: int, out: deque[tuple[int, bytes, int]]) -> None:
+        while self._requests.queue:
             try:
                 kind, value = self._requests.get_nowait()
             except queue.Empty:

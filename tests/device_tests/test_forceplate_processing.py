@@ -63,6 +63,37 @@ def test_decimator_rejects_non_integer_ratio_and_passthrough() -> None:
     assert [y[0] for _, _, y in run(dec, np.arange(5.0))] == [0.0, 1.0, 2.0, 3.0, 4.0]
 
 
+@pytest.mark.parametrize(("rate_in", "rate_out"), [(1000.0, 100.0), (1000.0, 1000.0),
+                                                   (500.0, 100.0)])
+@pytest.mark.parametrize("case", ["plain", "short_gap", "long_gap_and_repeat"])
+def test_decimator_block_push_matches_sample_by_sample(rate_in: float, rate_out: float,
+                                                       case: str) -> None:
+    rng = np.random.default_rng(int(rate_in) + len(case))
+    counters = [(2**32 - 700 + i) % 2**32 for i in range(3000)]  # wraps at 2**32
+    if case == "short_gap":
+        del counters[1200:1204]
+    elif case == "long_gap_and_repeat":
+        del counters[800:1500]
+        counters.insert(2000, counters[1999])
+    times = [10**15 + i * 10**6 + int(rng.integers(0, 1000)) for i in range(len(counters))]
+    values = rng.normal(0.0, 100.0, (len(counters), 6))
+    one, block = FirDecimator(rate_in, rate_out), FirDecimator(rate_in, rate_out)
+    expected = []
+    for i, (c, t) in enumerate(zip(counters, times, strict=True)):
+        expected += [(i, *o) for o in one.push(c, t, tuple(values[i].tolist()))]
+    got = []
+    pos = 0
+    while pos < len(counters):
+        m = int(rng.integers(0, 300))
+        got += [(pos + j, c, t, y) for j, c, t, y in block.push_block(
+            counters[pos : pos + m], times[pos : pos + m], values[pos : pos + m])]
+        pos += m
+    assert [g[:3] for g in got] == [e[:3] for e in expected]
+    for g, e in zip(got, expected, strict=True):
+        np.testing.assert_array_equal(g[3], e[3])  # bit for bit
+    assert (block.resets, block.filled_frames) == (one.resets, one.filled_frames)
+
+
 # --- clock mapping -------------------------------------------------------------------
 
 

@@ -9,16 +9,23 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from devices.core import FaultPlan, MissingDependencyError, Sample
-from devices.forceplate.bench import bench_twin_driver
-from devices.forceplate.calibration import TareError
+from devices.core import FaultPlan, MissingDependencyError, Sample, ScaledClock
+from devices.forceplate.bench import bench_twin_driver, typical_stream
+from devices.forceplate.calibration import Calibration, TareError
+from devices.forceplate.codec import FrameParser, lab_to_plate
 from devices.forceplate.driver import ForcePlateDriver
 from devices.forceplate.factory import driver_from_config, twin_from_config
 from devices.forceplate.sdk_bertec import BertecSdkDriver
 from devices.forceplate.state import PlateState
-from devices.forceplate.twin import DEFAULT_CHANNEL_OFFSETS, ForcePlateTwin
+from devices.forceplate.twin import DEFAULT_CHANNEL_OFFSETS, ForcePlateTwin, _Client
 from devices.subject import SimulatedSubject, SubjectConfig
-from scenes_spec.forceplate_wire import Status
+from scenes_spec.forceplate_wire import (
+    DataMessage,
+    Status,
+    StatusMessage,
+    encode_data,
+    encode_status,
+)
 
 H = 0.015
 
@@ -82,6 +89,128 @@ def test_1000hz_for_2s_without_drops() -> None:
     assert result["bad_frames"] == 0 and result["skipped_bytes"] == 0
     assert result["measured_rate_hz"] == pytest.approx(1000.0, rel=0.02)
     assert result["decimated_frames"] >= 150  # 100 Hz stream minus the filter start-up
+    assert result["log_times_monotonic"]
+    assert 0 < result["cpu_s_per_sim_s"] < 1.0
+
+
+def test_1000hz_on_a_clock_8x_faster_without_drops() -> None:
+    result = bench_twin_driver(rate_hz=1000.0, duration_s=8.0, clock=ScaledClock(8.0))
+    assert result["speed"] == 8.0
+    assert result["frames_sent"] >= 7500
+    assert result["drops"] == 0
+    assert result["gaps"] == 0 and result["missed"] == 0
+    assert result["bad_frames"] == 0 and result["skipped_bytes"] == 0
+    assert result["measured_rate_hz"] == pytest.approx(1000.0, rel=0.05)  # clock time
+    assert result["log_times_monotonic"]
+    assert result["cpu_s_per_sim_s"] > 0  # measured about 0.04 (0.3 core at 8x)
+
+
+@pytest.mark.parametrize("send_block_s", [0.01, 0.0])
+def test_block_sending_keeps_every_frame_and_its_own_timestamp(send_block_s: float) -> None:
+    twin = ForcePlateTwin(status_step_s=0.005, autozero=False, send_block_s=send_block_s)
+    assert twin.block_frames == (10 if send_block_s else 1)
+    twin.start()
+    sink = Collector()
+    driver = ForcePlateDriver("forceplate", twin.address, decimate_hz=None)
+    try:
+        driver.connect()
+        driver.configure()
+        driver.start(sink)
+        assert driver.wait_for_state(PlateState.STREAMING, 3.0)
+        assert wait_until(lambda: len(sink.stream("wrench")) >= 800, 5.0)
+    finally:
+        driver.close()
+        twin.stop()
+    wrench = sink.stream("wrench")
+    counters = [s.counter for s in wrench]
+    assert counters == list(range(counters[0], counters[0] + len(counters)))
+    device = np.array([s.data["device_time_ns"] for s in wrench])
+    assert np.all(np.diff(device) == 1_000_000)  # each frame keeps its own device time
+    log = np.array([s.log_time_ns for s in wrench])
+    publish = np.array([s.publish_time_ns for s in wrench])
+    assert np.all(np.diff(log) >= 0) and np.all(publish <= log)
+    assert np.median(np.diff(publish[-500:])) == pytest.approx(1_000_000, rel=0.05)
+    if send_block_s:  # one write per 10 frames (a few partial blocks at connection)
+        assert twin.data_writes <= twin.frames_sent / 10 + 10
+        assert np.median(np.diff(log)) == 0  # a block arrives at once
+    else:
+        assert twin.data_writes > twin.frames_sent / 3
+
+
+@pytest.mark.parametrize("rate_hz", [1000.0, 250.0])
+def test_block_frames_are_the_array_maths_of_the_subject(rate_hz: float) -> None:
+    """The per-frame Python maths of a block equals lab_to_plate + offsets + noise on arrays."""
+    config = SubjectConfig(seed=3)
+    twin = ForcePlateTwin(subject=SimulatedSubject(config), rate_hz=rate_hz, seed=5,
+                          surface_offset_m=H, drift_ppm=300.0, device_time_origin_ns=10**12)
+
+    class Sink:
+        def sendall(self, data: bytes) -> None:
+            pass
+
+    client = _Client(Sink())  # type: ignore[arg-type]
+    client.streaming = True
+    twin._client = client
+    subject, rng = SimulatedSubject(config), np.random.default_rng(5)
+    steps_per_frame = int(1000 / rate_hz)
+    k = 0
+    for n in (1, 10, 7, 33, 10):
+        ks, frames = twin._generate(k, k + n)
+        frame = subject.advance(n * steps_per_frame)
+        idx = np.arange(n) * steps_per_frame
+        wrench = lab_to_plate(frame.grf_x[idx], frame.grf_y[idx], frame.grf_z[idx],
+                              frame.cop_x[idx], frame.cop_y[idx], h=H)
+        wrench += twin.channel_offsets + rng.standard_normal((n, 6)) * twin.noise
+        assert ks == list(range(k, k + n))
+        assert frames == [encode_data(j, twin.device_time_ns(j), row)
+                          for j, row in zip(ks, wrench.tolist(), strict=True)]
+        k += n
+    with pytest.raises(ValueError, match="send_block_s"):
+        ForcePlateTwin(send_block_s=-1.0)
+
+
+def _stream_with_events() -> bytes:
+    """Data frames with a status, a gap, unloaded frames, odd values and a counter wrap."""
+    frames = [encode_data(i, i * 1_000_000, (4.0, -1.5, 667.0 - (200 <= i < 260) * 660.0,
+                                             -2.0, 25.0, 0.3 + 1e-3 * i)) for i in range(400)]
+    frames.insert(120, encode_status(int(Status.AUTOZERO_WORKING), 120, 120_000_000, "az"))
+    del frames[300:304]  # a 4-frame gap
+    frames.append(encode_data(2**32 - 3, 10**9, (float("nan"), 0.0, 800.0, 1.0, 2.0, 3.0)))
+    wrap = [encode_data((2**32 - 2 + i) % 2**32, 10**9 + (i + 1) * 1_000_000,
+                        (1.0, 2.0, 700.0, 0.5, -0.5, 0.1)) for i in range(30)]
+    return b"".join(frames) + typical_stream(1) + b"".join(wrap) + typical_stream(600)
+
+
+@pytest.mark.parametrize("chunk", [46, 460, 1000, 1 << 16])
+def test_block_processing_gives_the_per_frame_samples(chunk: int) -> None:
+    stream = _stream_with_events()
+    calibration = {"scale": [1.01, 0.99, 1.0, 1.02, 0.98, 1.0],
+                   "offset": [0.5, -0.2, 3.0, 0.01, -0.02, 0.0]}
+    drivers = []
+    for _ in range(2):
+        driver = ForcePlateDriver("forceplate", "tcp://127.0.0.1:1",
+                                  calibration=Calibration(**calibration))
+        driver.setup_stream(1000.0, 0.015)
+        collected = Collector()
+        driver._sink = driver.guard_sink(collected)
+        drivers.append((driver, collected, FrameParser()))
+    (one, got_one, parser_one), (block, got_block, parser_block) = drivers
+    for i, start in enumerate(range(0, len(stream), chunk)):
+        host = 10**15 + i * 7_000_000
+        data = stream[start : start + chunk]
+        for msg in parser_one.feed(data):  # the previous dispatch: frame by frame
+            if isinstance(msg, DataMessage):
+                one.handle_data(msg, host)
+            elif isinstance(msg, StatusMessage):
+                one.handle_status(msg.code, msg.text, msg.counter, host)
+        block._dispatch(parser_block.feed(data), host)
+    assert len(got_one.samples) > 1000
+    # streams, order, times and values (repr: exact floats, and NaN equals NaN)
+    assert [repr(x) for x in got_block.samples] == [repr(x) for x in got_one.samples]
+    assert block.stats.summary() == one.stats.summary()
+    assert block.stats_decimated.frames == one.stats_decimated.frames > 50
+    np.testing.assert_array_equal(block.raw_window(5000), one.raw_window(5000))
+    assert repr(block.latest) == repr(one.latest)
 
 
 def test_measured_rate_and_time_mapping(rig) -> None:
@@ -206,9 +335,12 @@ def test_reconnect_after_twin_disconnect(rig) -> None:
     assert wait_until(lambda: driver.stats.reconnects >= 2, 5.0)
 
 
-@pytest.mark.parametrize("rig", [{"faults": FaultPlan(dropout_prob=0.02, corrupt_prob=0.02,
-                                                      jitter_s=0.002, seed=4)}],
-                         indirect=True)
+@pytest.mark.parametrize("rig", [
+    {"faults": FaultPlan(dropout_prob=0.02, corrupt_prob=0.02, jitter_s=0.002, seed=4)},
+    {"faults": FaultPlan(dropout_prob=0.02, corrupt_prob=0.02, jitter_s=0.002, seed=4),
+     "send_block_s": 0.0},
+    {"faults": FaultPlan(dropout_prob=0.02, corrupt_prob=0.02, seed=5)},
+], indirect=True)
 def test_dropouts_and_corruption_are_counted(rig) -> None:
     twin, driver, _ = rig
     time.sleep(1.0)
