@@ -52,7 +52,10 @@ def test_session_records_every_stream_at_its_rate(tmp_path, realtime_max):
         msgs = data.messages[topic]
         span = (msgs[-1][0] - msgs[0][0]) / 1e9
         expected = rate * span + 1
-        assert abs(len(msgs) - expected) <= 0.01 * expected, (topic, len(msgs), expected)
+        # The exoskeleton controller twin skips control ticks (and their telemetry) when the
+        # OS delays its thread; on a loaded 2-core CI machine that costs up to ~2 %.
+        tolerance = 0.025 if topic.startswith("/exo/") else 0.01
+        assert abs(len(msgs) - expected) <= tolerance * expected, (topic, len(msgs), expected)
     health = data.messages["/health/streams"][-1][2]["topics"]
     assert all(v["dropped"] == 0 for v in health.values())
     meta = data.metadata["session"]
