@@ -119,6 +119,11 @@ class TwinRig:
                         # the knee and applies torque, under the plate's lock
                         twin.advance_subject = False
                         twin._subject_lock = plate.subject_lock
+                    speed = float(getattr(self.clock, "speed", 1.0))
+                    if device.family == "exo" and speed > 1.0:
+                        # Faster than real time the watchdog keeps its *real-time* budget
+                        # (60 ms): OS scheduling jitter does not shrink with the simulation.
+                        twin.config.watchdog_timeout_s *= speed
                 twin.start()
                 self.twins[device.name] = twin
         except Exception:

@@ -58,6 +58,9 @@ def serve(config_path: Path | None, *, twin: bool, port: int, clock_spec: dict |
                 continue
             opts = rig.driver_options(name) if rig is not None else None
             driver = build_driver(device, clock=clock, options=opts)
+            speed = float(getattr(clock, "speed", 1.0))
+            if device.family == "exo" and speed > 1.0 and hasattr(driver, "silence_timeout_s"):
+                driver.silence_timeout_s *= speed  # real-time budget in fast dry runs (D20)
             service = (ExoService if device.family == "exo" else DeviceService)(name, driver, bus)
             service.start()
             services.append(service)

@@ -291,6 +291,9 @@ def run_session(options: RunOptions) -> SessionResult:
                 continue  # the scene peer is on the bus itself (scenes_spec.vr contract)
             opts = rig.driver_options(name) if rig is not None else None
             driver = build_driver(device, clock=clock, options=opts)
+            speed = float(getattr(clock, "speed", 1.0))
+            if device.family == "exo" and speed > 1.0 and hasattr(driver, "silence_timeout_s"):
+                driver.silence_timeout_s *= speed  # real-time budget in fast dry runs (D20)
             service_cls = ExoService if device.family == "exo" else DeviceService
             service = service_cls(name, driver, bus)
             service.start()
