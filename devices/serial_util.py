@@ -74,6 +74,8 @@ from devices.core import (
 
 __all__ = [
     "BAUD_IGNORED_SCHEMES",
+    "DEFAULT_MIN_WAKE_S",
+    "DEFAULT_WRITE_BLOCK_S",
     "DeviceTimeMapper",
     "FaultInjector",
     "LinkLostError",
@@ -98,6 +100,10 @@ BAUD_IGNORED_SCHEMES = ("socket://", "loop://")
 """URL schemes whose transport ignores the baud rate (probing bauds there is pointless)."""
 _READ_CHUNK = 65536  # bytes drained per read call
 _POLL_S = 0.05  # longest blocking wait of the reader and twin threads, s
+DEFAULT_WRITE_BLOCK_S = 0.016
+"""Clock time a serial twin gathers into one write, s (an FTDI adapter's latency timer)."""
+DEFAULT_MIN_WAKE_S = 0.004
+"""Shortest real time between a serial twin's block writes, s (clocks faster than real)."""
 _JOIN_S = 2.0  # how long stop() waits for a thread, s
 
 
@@ -300,6 +306,13 @@ class DeviceTimeMapper:
     The offset is the minimum of ``host - device`` over the last ``window`` samples: the
     least-delayed arrival bounds the transport latency, and a window (rather than an
     all-time minimum) follows slow drift between the clocks.
+
+    Samples that arrive together in one read (a twin's write block, a USB transfer) share
+    that read's host time (their ``log_time``); within such a chunk the last sample is the
+    least delayed, so the minimum follows it and the mapped times stay evenly spaced at the
+    device's own spacing. Right after a reset the mapped time of each sample is its own
+    receive time until a less delayed one arrives (the first chunk maps to its receive
+    time); drivers reset the mapper on a reconnect and on a clock skip.
 
     Parameters
     ----------
@@ -1009,6 +1022,19 @@ class SerialTwin(Twin):
     :meth:`_next_due_ns`; :meth:`_power_cycle` resets the device after a simulated unplug.
     Replies go straight out through :meth:`reply` (no faults: tests stay deterministic).
 
+    Streamed output goes out in blocks of clock time: every ``write_block_s`` (on a grid
+    from the start) the loop wakes, makes every item scheduled by then (each with its own
+    scheduled time, so device counters and timestamps stay exact) and writes everything
+    due in one write, as a USB-serial adapter does with its latency timer (FTDI: 16 ms).
+    On a clock faster than real time a block lasts at least ``min_wake_s`` of real time
+    (``max(write_block_s, min_wake_s * speed)`` of clock time), so a dry run at ``--speed
+    N`` does not wake the loop N times as often. Bytes from the driver wake the loop at
+    once; items due by then are written before the reply, so the wire order is that of the
+    device. The loop waits in real time, the clock time divided by the clock's ``speed``.
+    ``write_block_s=0`` writes each item when due. A clock
+    :meth:`~devices.core.ScaledClock.skip` calls :meth:`_on_clock_skip`: the device pauses
+    over the skipped time instead of catching it up in a burst.
+
     Parameters
     ----------
     name : str
@@ -1024,16 +1050,40 @@ class SerialTwin(Twin):
         Drives the output schedule.
     faults : FaultPlan or None
         Faults to inject.
+    write_block_s : float
+        Clock time gathered into one write, s (0: one write per item).
+    min_wake_s : float
+        Shortest real time between two block writes, s (matters above real-time speed).
+
+    Attributes
+    ----------
+    bytes_sent : int
+        Bytes written to the pipe.
+    bytes_dropped : int
+        Bytes the pipe did not take (no reader, full buffer): lost, as on a real UART.
     """
 
     family = "serial"
 
     def __init__(self, name: str, *, transport: Literal["pty", "tcp"] = "pty", port: int = 0,
                  link: str | Path | None = None, clock: Clock | None = None,
-                 faults: FaultPlan | None = None) -> None:
+                 faults: FaultPlan | None = None,
+                 write_block_s: float = DEFAULT_WRITE_BLOCK_S,
+                 min_wake_s: float = DEFAULT_MIN_WAKE_S) -> None:
         super().__init__(name, clock=clock, faults=faults)
         if transport not in ("pty", "tcp"):
             raise ValueError(f"transport must be 'pty' or 'tcp', got {transport!r}")
+        if not write_block_s >= 0 or not min_wake_s >= 0:
+            raise ValueError(f"write_block_s and min_wake_s must be >= 0, got "
+                             f"{write_block_s}, {min_wake_s}")
+        self.write_block_s = float(write_block_s)
+        self.min_wake_s = float(min_wake_s)
+        speed = float(getattr(self.clock, "speed", 1.0)) or 1.0
+        self._speed = speed
+        self._block_ns = (round(max(self.write_block_s, self.min_wake_s * speed) * 1e9)
+                          if self.write_block_s > 0 else 0)
+        self._epoch = getattr(self.clock, "epoch", 0)
+        self._next_flush_ns = 0
         self.transport = transport
         self.tcp_port = port
         self.link = link
@@ -1047,6 +1097,7 @@ class SerialTwin(Twin):
         self._pending_disconnect: list[float | None] = []
         self.t_start_ns = 0
         self.bytes_sent = 0
+        self.bytes_dropped = 0
         self.errors = 0
 
     # ------------------------------------------------------------------ hooks
@@ -1076,6 +1127,10 @@ class SerialTwin(Twin):
     def _corrupt_pattern(self) -> int | None:
         return None
 
+    def _on_clock_skip(self, now_ns: int) -> None:
+        """The clock jumped over idle time (:meth:`~devices.core.ScaledClock.skip`): restart
+        the stream schedule at ``now_ns`` (the device pauses; nothing is made in a burst)."""
+
     # ------------------------------------------------------------------ life cycle
     @property
     def address(self) -> str:
@@ -1095,7 +1150,7 @@ class SerialTwin(Twin):
         else:
             self.pipe = TcpSerialServer(self.tcp_port)
         self._stop_evt.clear()
-        self.t_start_ns = self.clock.now_ns()
+        self.t_start_ns = self._next_flush_ns = self.clock.now_ns()
         self._power_cycle(self.t_start_ns)
         self._thread = threading.Thread(target=self._serve, name=f"{self.name}-twin",
                                         daemon=True)
@@ -1115,7 +1170,12 @@ class SerialTwin(Twin):
     def reply(self, data: bytes) -> None:
         """Send a reply at once (no fault injection)."""
         if self.pipe is not None:
-            self.bytes_sent += self.pipe.write(data)
+            self._write(self.pipe, data)
+
+    def _write(self, pipe: PtyPair | TcpSerialServer, data: bytes) -> None:
+        sent = pipe.write(data)
+        self.bytes_sent += sent
+        self.bytes_dropped += len(data) - sent
 
     def disconnect(self, down_s: float | None = 0.5) -> None:
         """Simulate an unplug (done by the serving thread at its next loop).
@@ -1150,11 +1210,30 @@ class SerialTwin(Twin):
 
     def _serve_once(self, pipe: PtyPair | TcpSerialServer) -> None:
         now = self.clock.now_ns()
+        epoch = getattr(self.clock, "epoch", 0)
+        if epoch != self._epoch:
+            self._epoch = epoch
+            self._on_clock_skip(now)
+            self._next_flush_ns = now
         if self.injector.disconnect_due((now - self.t_start_ns) / 1e9):
             self._pending_disconnect.append(self.faults.reconnect_after_s)
         if self._pending_disconnect:
             self._unplug(pipe, self._pending_disconnect.pop(0))
             return
+        if now >= self._next_flush_ns:
+            self._flush(pipe, now)
+            if self._block_ns > 0:  # the next grid point after now
+                blocks = (now - self.t_start_ns) // self._block_ns + 1
+                self._next_flush_ns = self.t_start_ns + blocks * self._block_ns
+        data = pipe.read(timeout=self._wait_s(now))
+        if data:
+            now = self.clock.now_ns()
+            self._flush(pipe, now)  # what the device sent before it got the bytes
+            self._on_receive(data, now)
+
+    def _flush(self, pipe: PtyPair | TcpSerialServer, now: int) -> None:
+        """Make the streamed items due by ``now`` and write every item due, in one write."""
+        outbox = self._outbox
         for t_sched, item in self._stream_due(now):
             if self.injector.drop():
                 continue
@@ -1163,19 +1242,24 @@ class SerialTwin(Twin):
             # a serial line never reorders: jitter delays, but keeps the order
             t_send = max(t_sched + self.injector.delay_ns(), self._last_send_ns)
             self._last_send_ns = t_send
-            self._outbox.append((t_send, item))
-        if self._outbox:
+            outbox.append((t_send, item))
+        if outbox and outbox[0][0] <= now:
             chunks = []
-            while self._outbox and self._outbox[0][0] <= now:
-                chunks.append(self._outbox.popleft()[1])
-            if chunks:
-                self.bytes_sent += pipe.write(b"".join(chunks))
-        due = [t for t in (self._next_due_ns(), self._outbox[0][0] if self._outbox else None)
-               if t is not None]
-        timeout = _POLL_S if not due else min(max((min(due) - now) / 1e9, 0.0), 0.005)
-        data = pipe.read(timeout=timeout)
-        if data:
-            self._on_receive(data, self.clock.now_ns())
+            while outbox and outbox[0][0] <= now:
+                chunks.append(outbox.popleft()[1])
+            self._write(pipe, b"".join(chunks))
+
+    def _wait_s(self, now: int) -> float:
+        """Real time until the loop must wake for the next item or block, s."""
+        due = self._next_due_ns()
+        if self._outbox:
+            head = self._outbox[0][0]
+            due = head if due is None else min(due, head)
+        if due is None:
+            return _POLL_S
+        if self._block_ns > 0:
+            due = max(due, self._next_flush_ns)
+        return min(max((due - now) / 1e9 / self._speed, 0.0), _POLL_S)
 
 
 # --------------------------------------------------------------------------------------

@@ -140,6 +140,7 @@ class Engine:
         self.on_state = on_state
         self.preflight_devices = tuple(preflight_devices or ())
         self.idle_cap_s = 1.0
+        self.setup_attempts = 3
         self.events: queue.Queue[Event] = queue.Queue()
         self.state = State.IDLE
         self.current: ScheduledTrial | None = None
@@ -265,12 +266,18 @@ class Engine:
         self._set_state(State.SETUP)
         self._mark("trial_setup", **fields)
         setting = self.settings[(trial.protocol, trial.toi)]
-        try:
-            vr_ack = self.control.set_vr(trial.elevation, trial.scene, trial.workpiece)
-            exo_ack = self.control.set_exo(setting)
-        except Exception as exc:
-            self._safe()
-            raise EngineError(f"trial {trial.index} (TOI {trial.toi}) setup failed: {exc}") from exc
+        for attempt in range(self.setup_attempts):
+            try:
+                vr_ack = self.control.set_vr(trial.elevation, trial.scene, trial.workpiece)
+                exo_ack = self.control.set_exo(setting)
+                break
+            except Exception as exc:
+                self._safe()
+                self._mark("setup_failed", trial=trial.index, attempt=attempt + 1,
+                           error=str(exc))
+                if attempt + 1 == self.setup_attempts:
+                    raise EngineError(f"trial {trial.index} (TOI {trial.toi}) setup failed "
+                                      f"{self.setup_attempts} times: {exc}") from exc
         self._set_state(State.COUNTDOWN)
         event = self._wait(trial.countdown_s, idle=True)
         if event is not None:

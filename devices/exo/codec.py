@@ -1,8 +1,14 @@
 """Knee-exoskeleton host <-> controller CAN codec (pure: frames <-> typed messages, no I/O).
 
 The wire format is the DBC file ``exo.dbc`` next to this module (classic CAN, 1 Mbit/s,
-standard 11-bit identifiers, Intel byte order); cantools does the bit packing, scaling and
-range checks, this module adds the checksum, the rolling counters and SI dataclasses.
+standard 11-bit identifiers, Intel byte order). cantools loads it; the per-frame bit packing,
+scaling and range checks run on a layout compiled once from cantools' signal definitions
+(:class:`_Layout`: shifts, masks, scales, ranges), because cantools' own per-frame
+``encode``/``decode`` costs tens of microseconds, which the 400 telemetry frames per second
+of every dry run pay. The compiled path computes exactly what cantools computes
+(``round((value - offset) / scale)`` on encoding, ``raw * scale + offset`` on decoding); a
+test checks it bit for bit against cantools. This module adds the checksum, the rolling
+counters and SI dataclasses.
 
 Messages
 --------
@@ -48,6 +54,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -88,6 +95,7 @@ __all__ = [
     "frame_checksum",
     "record_of",
     "stream_of",
+    "telemetry_encoder",
 ]
 
 DBC_PATH = Path(__file__).with_name("exo.dbc")
@@ -156,6 +164,9 @@ class LegFault(enum.IntFlag):
     OVER_TORQUE = 1
     OVER_VELOCITY = 2
     OVER_TEMPERATURE = 4
+
+
+_LEG_FAULTS = tuple(LegFault(bits) for bits in range(8))  # every 3-bit FaultBits value
 
 
 # --------------------------------------------------------------------------- messages
@@ -430,6 +441,137 @@ def _messages() -> dict[int, DbcMessage]:
     return {msg.frame_id: msg for msg in database().messages}
 
 
+@dataclass(frozen=True, slots=True)
+class _Field:
+    """One signal of a compiled layout (Intel byte order)."""
+
+    name: str
+    shift: int
+    mask: int
+    sign_bit: int  # 0 for unsigned signals
+    scale: float
+    offset: float
+    identity: bool  # raw value == physical value (scale 1, offset 0, integer)
+    minimum: float
+    maximum: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    """A DBC message compiled for fast packing: its fields, checksum last.
+
+    ``pack(signals) -> bytes`` (values already in range, checksum appended),
+    ``unpack(data) -> dict`` (physical values of every field but the checksum),
+    ``encode(values, saturate) -> bytes`` (values in field order, range-checked or saturated
+    as :func:`encode` documents) and ``decode(data) -> tuple`` (values in field order, or
+    ``None`` when one lies outside its range) are straight-line functions generated from
+    the fields: no per-signal loop or lookup.
+    """
+
+    frame_id: int
+    name: str
+    length: int
+    fields: tuple[_Field, ...]  # every signal but the checksum, in DBC order
+    checksum_shift: int
+    crc_seed: int  # CRC-8 state after the two identifier bytes
+    limits: tuple[tuple[str, float, float], ...]  # (name, minimum, maximum) per field
+    pack: Callable[[dict[str, Any]], bytes]
+    unpack: Callable[[bytes], dict[str, Any]]
+    encode: Callable[[tuple[Any, ...], bool], bytes]
+    decode: Callable[[bytes], tuple[Any, ...] | None]
+
+
+def _compile(dbc: DbcMessage) -> _Layout:
+    fields = []
+    checksum_shift = -1
+    for sig in dbc.signals:
+        if sig.byte_order != "little_endian" or sig.is_float:
+            raise ValueError(f"{dbc.name}.{sig.name}: only Intel integer signals are compiled")
+        if sig.name == "Checksum":
+            checksum_shift = sig.start
+            continue
+        conversion = sig.conversion
+        scale, offset = conversion.scale, conversion.offset
+        fields.append(_Field(
+            sig.name, sig.start, (1 << sig.length) - 1,
+            1 << (sig.length - 1) if sig.is_signed else 0, scale, offset,
+            scale == 1 and offset == 0 and isinstance(scale, int) and isinstance(offset, int),
+            float(sig.minimum), float(sig.maximum)))
+    if checksum_shift != 8 * (dbc.length - 1):
+        raise ValueError(f"{dbc.name}: the checksum must be the last byte")
+    crc = 0xFF
+    for byte in (dbc.frame_id & 0xFF, (dbc.frame_id >> 8) & 0xFF):
+        crc = _CRC8_TABLE[crc ^ byte]
+    return _Layout(dbc.frame_id, dbc.name, dbc.length, tuple(fields), checksum_shift, crc,
+                   tuple((f.name, f.minimum, f.maximum) for f in fields),
+                   *_generate(dbc.name, dbc.length, fields, crc))
+
+
+def _generate(name: str, length: int, fields: list[_Field], crc_seed: int) -> tuple[Any, ...]:
+    """A message's ``pack``, ``unpack``, ``encode`` and ``decode`` (see :class:`_Layout`),
+    generated as source and compiled. Same arithmetic as cantools: ``round((value - offset)
+    / scale)`` and ``raw * scale + offset``, constants written with ``repr`` (which
+    round-trips floats exactly)."""
+    def raw_of(value: str, f: _Field) -> str:
+        return (f"round({value})" if f.identity
+                else f"round(({value} - {f.offset!r}) / {f.scale!r})")
+
+    def checksum() -> list[str]:
+        return [f"    body = word.to_bytes({length - 1}, 'little')",
+                f"    crc = {crc_seed}",
+                "    for byte in body:",
+                "        crc = table[crc ^ byte]",
+                "    return body + bytes((crc ^ 0xFF,))"]
+
+    pack = ["def pack(s):", "    word = 0"]
+    encode = ["def encode(values, saturate):",
+              f"    {', '.join(f'v{i}' for i in range(len(fields)))}, = values",
+              "    word = 0"]
+    unpack = ["def unpack(data):", "    word = int.from_bytes(data, 'little')"]
+    physical = []
+    for i, f in enumerate(fields):
+        pack.append(f"    word |= ({raw_of(f's[{f.name!r}]', f)} & {f.mask:#x}) << {f.shift}")
+        lo, hi = f.minimum, f.maximum
+        encode += [f"    if not {lo!r} <= v{i} <= {hi!r}:  # also NaN",
+                   f"        if v{i} != v{i} or not saturate:",
+                   f"            raise EncodeRangeError({name!r}, {f.name!r}, v{i}, {lo!r}, "
+                   f"{hi!r})",
+                   f"        v{i} = min(max(v{i}, {lo!r}), {hi!r})",
+                   f"    word |= ({raw_of(f'v{i}', f)} & {f.mask:#x}) << {f.shift}"]
+        unpack.append(f"    r{i} = (word >> {f.shift}) & {f.mask:#x}")
+        if f.sign_bit:
+            unpack += [f"    if r{i} & {f.sign_bit:#x}:", f"        r{i} -= {f.sign_bit << 1:#x}"]
+        if not f.identity:
+            unpack.append(f"    r{i} = r{i} * {f.scale!r} + {f.offset!r}")
+        physical.append(f"r{i}")
+    decode = [line.replace("def unpack(", "def decode(") for line in unpack]
+    bounds = " and ".join(f"{f.minimum - 1e-9!r} <= r{i} <= {f.maximum + 1e-9!r}"
+                          for i, f in enumerate(fields))
+    decode += [f"    if not ({bounds}):", "        return None",
+               f"    return ({', '.join(physical)},)"]
+    unpack.append("    return {" + ", ".join(f"{f.name!r}: r{i}" for i, f in enumerate(fields))
+                  + "}")
+    source = "\n".join(pack + checksum() + encode + checksum() + unpack + decode)
+    namespace: dict[str, Any] = {"table": _CRC8_TABLE, "EncodeRangeError": EncodeRangeError}
+    exec(compile(source, f"<exo codec {name}>", "exec"), namespace)
+    return namespace["pack"], namespace["unpack"], namespace["encode"], namespace["decode"]
+
+
+@functools.cache
+def _layouts() -> dict[int, _Layout]:
+    return {frame_id: _compile(dbc) for frame_id, dbc in _messages().items()}
+
+
+def _pack(layout: _Layout, signals: dict[str, Any]) -> bytes:
+    """Physical values (already in range) to frame bytes with the checksum."""
+    return layout.pack(signals)
+
+
+def _unpack(layout: _Layout, data: bytes) -> dict[str, Any]:
+    """Physical values of every signal but the checksum (as cantools' ``decode``)."""
+    return layout.unpack(data)
+
+
 def _to_signals(msg: ExoMessage) -> tuple[int, dict[str, float]]:
     if isinstance(msg, LegTelemetry):
         if msg.leg not in (Leg.LEFT, Leg.RIGHT):
@@ -464,6 +606,30 @@ def _to_signals(msg: ExoMessage) -> tuple[int, dict[str, float]]:
             "FaultCode": int(msg.code), "Leg": int(msg.leg), "Latched": int(msg.latched),
             "Value": msg.value, "Limit": msg.limit, "Counter": msg.counter}
     raise TypeError(f"not an exoskeleton message: {msg!r}")
+
+
+def _to_values(msg: ExoMessage) -> tuple[int, tuple[Any, ...]]:
+    """:func:`_to_signals` as values in the DBC field order (the compiled ``encode``)."""
+    kind = type(msg)
+    if kind is LegTelemetry:
+        assert isinstance(msg, LegTelemetry)
+        if msg.leg not in (Leg.LEFT, Leg.RIGHT):
+            raise ValueError(f"telemetry leg must be LEFT or RIGHT, got {msg.leg!r}")
+        return (0x200 if msg.leg == Leg.LEFT else 0x201), (
+            msg.knee_angle_rad, msg.knee_velocity_rad_s, msg.torque_commanded_nm,
+            msg.torque_measured_nm, msg.motor_temperature_c, int(msg.fault_bits), msg.counter)
+    frame_id, signals = _to_signals(msg)
+    return frame_id, tuple(signals[f.name] for f in _layouts()[frame_id].fields)
+
+
+def _from_values(frame_id: int, v: tuple[Any, ...]) -> ExoMessage:
+    """:func:`_from_signals` from values in the DBC field order (the compiled ``decode``)."""
+    if frame_id == 0x200 or frame_id == 0x201:
+        return LegTelemetry(Leg.LEFT if frame_id == 0x200 else Leg.RIGHT, float(v[0]),
+                            float(v[1]), float(v[2]), float(v[3]), float(v[4]),
+                            _LEG_FAULTS[v[5]], v[6])
+    return _from_signals(frame_id, dict(zip((f.name for f in _layouts()[frame_id].fields), v,
+                                            strict=True)))
 
 
 def _from_signals(frame_id: int, s: dict[str, Any]) -> ExoMessage:
@@ -518,6 +684,14 @@ def encode(msg: ExoMessage, *, saturate: bool | None = None) -> CanFrame:
     EncodeRangeError
         A value lies outside its range and ``saturate`` is false (or a value is NaN).
     """
+    frame_id, values = _to_values(msg)
+    if saturate is None:
+        saturate = frame_id in CONTROLLER_MESSAGES
+    return CanFrame(frame_id, _layouts()[frame_id].encode(values, saturate))
+
+
+def _encode_reference(msg: ExoMessage, *, saturate: bool | None = None) -> CanFrame:
+    """:func:`encode` through cantools' own packing (the reference of the compiled path)."""
     frame_id, signals = _to_signals(msg)
     dbc = _messages()[frame_id]
     if saturate is None:
@@ -540,37 +714,63 @@ def encode(msg: ExoMessage, *, saturate: bool | None = None) -> CanFrame:
 
 
 def _check(arbitration_id: int, data: bytes, is_extended: bool,
-           is_remote: bool) -> DecodeError | DbcMessage:
+           is_remote: bool) -> DecodeError | _Layout:
     if is_extended:
         return DecodeError("extended_id", arbitration_id, "the protocol uses standard IDs only")
-    dbc = _messages().get(arbitration_id)
-    if dbc is None:
+    layout = _layouts().get(arbitration_id)
+    if layout is None:
         return DecodeError("unknown_id", arbitration_id, "not in exo.dbc")
     if is_remote:
         return DecodeError("remote_frame", arbitration_id, "remote frames are not used")
-    if len(data) != dbc.length:
+    if len(data) != layout.length:
         return DecodeError("bad_length", arbitration_id,
-                           f"{dbc.name} has {dbc.length} bytes, got {len(data)}")
-    expected = frame_checksum(arbitration_id, data)
+                           f"{layout.name} has {layout.length} bytes, got {len(data)}")
+    crc = layout.crc_seed
+    table = _CRC8_TABLE
+    for byte in data[:-1]:
+        crc = table[crc ^ byte]
+    expected = crc ^ 0xFF
     if data[-1] != expected:
         return DecodeError("bad_checksum", arbitration_id,
-                           f"{dbc.name} checksum 0x{data[-1]:02X}, expected 0x{expected:02X}")
-    return dbc
+                           f"{layout.name} checksum 0x{data[-1]:02X}, expected 0x{expected:02X}")
+    return layout
 
 
-def _decode_checked(dbc: DbcMessage, data: bytes) -> ExoMessage | DecodeError:
-    raw = dbc.decode(data, decode_choices=False, scaling=True)
-    assert isinstance(raw, dict)
-    for sig in dbc.signals:
-        value = raw[sig.name]
-        if not float(sig.minimum) - 1e-9 <= float(value) <= float(sig.maximum) + 1e-9:
-            return DecodeError("bad_value", dbc.frame_id,
-                               f"{dbc.name}.{sig.name} = {value} outside "
-                               f"[{sig.minimum}, {sig.maximum}]")
+def telemetry_encoder(leg: Leg) -> Callable[[tuple[Any, ...]], bytes]:
+    """The compiled, saturating encoder of one leg's telemetry frame (the twin's hot path).
+
+    It takes the :class:`LegTelemetry` values in frame order, ``(knee_angle_rad,
+    knee_velocity_rad_s, torque_commanded_nm, torque_measured_nm, motor_temperature_c,
+    int(fault_bits), counter)``, and returns the frame's data: the bytes
+    ``encode(LegTelemetry(leg, *values)).data`` gives, without building the message.
+    """
+    if leg not in (Leg.LEFT, Leg.RIGHT):
+        raise ValueError(f"telemetry leg must be LEFT or RIGHT, got {leg!r}")
+    compiled = _layouts()[0x200 if leg == Leg.LEFT else 0x201].encode
+    return lambda values: compiled(values, True)
+
+
+def _decode_checked(layout: _Layout, data: bytes) -> ExoMessage | DecodeError:
+    values = layout.decode(data)
+    if values is None:  # name the first value out of range
+        raw = layout.unpack(data)
+        for name, lo, hi in layout.limits:
+            value = raw[name]
+            if not lo - 1e-9 <= value <= hi + 1e-9:
+                return DecodeError("bad_value", layout.frame_id,
+                                   f"{layout.name}.{name} = {value} outside [{lo:g}, {hi:g}]")
+        values = tuple(raw.values())  # pragma: no cover - the same bounds
     try:
-        return _from_signals(dbc.frame_id, raw)
+        return _from_values(layout.frame_id, values)
     except ValueError as exc:  # an enum value missing from our tables
-        return DecodeError("bad_value", dbc.frame_id, f"{dbc.name}: {exc}")
+        return DecodeError("bad_value", layout.frame_id, f"{layout.name}: {exc}")
+
+
+def _decode_reference(arbitration_id: int, data: bytes) -> dict[str, Any]:
+    """cantools' decoding of a frame's signals (the reference of the compiled path)."""
+    raw = _messages()[arbitration_id].decode(data, decode_choices=False, scaling=True)
+    assert isinstance(raw, dict)
+    return raw
 
 
 def decode_frame(arbitration_id: int, data: bytes | bytearray, *, is_extended: bool = False,
@@ -638,6 +838,7 @@ class ExoDecoder:
     """
 
     def __init__(self) -> None:
+        _layouts()  # load and compile exo.dbc now, not in the first frame's time budget
         self.stats = CodecStats()
         self._last_counter: dict[int, int] = {}
         self.last_counter_advanced = True
@@ -699,8 +900,27 @@ def stream_of(msg: ExoMessage) -> str:
     return STREAMS[type(msg)]
 
 
+_LEG_NAMES = {leg: leg.name.lower() for leg in Leg}
+_FAULT_NAMES = tuple(tuple(flag.name.lower() for flag in LegFault  # type: ignore[union-attr]
+                           if flag and flag in LegFault(bits)) for bits in range(8))
+
+
+def _telemetry_record(msg: LegTelemetry) -> dict[str, Any]:
+    """:func:`record_of` of a telemetry frame (400 per second: written out)."""
+    bits = int(msg.fault_bits)
+    return {"leg": _LEG_NAMES[msg.leg], "knee_angle_rad": msg.knee_angle_rad,
+            "knee_velocity_rad_s": msg.knee_velocity_rad_s,
+            "torque_commanded_nm": msg.torque_commanded_nm,
+            "torque_measured_nm": msg.torque_measured_nm,
+            "motor_temperature_c": msg.motor_temperature_c, "fault_bits": bits,
+            "faults": list(_FAULT_NAMES[bits]), "counter": msg.counter}
+
+
 def record_of(msg: ExoMessage) -> dict[str, Any]:
     """A flat JSON-ready dict of a message's fields (SI units, enums as lower-case names)."""
+    if (type(msg) is LegTelemetry and type(msg.leg) is Leg
+            and type(msg.fault_bits) is LegFault and 0 <= msg.fault_bits < 8):
+        return _telemetry_record(msg)
     out: dict[str, Any] = {}
     for name in msg.__dataclass_fields__:
         value = getattr(msg, name)

@@ -52,7 +52,11 @@ torque monitor after the limit is lowered and every sample stamp. A clock
 host's own bookkeeping are real time (``time.monotonic``): the acknowledgement and connect
 timeouts (``ack_timeout_s``, ``connect_timeout_s``), the heartbeat thread's sleeps (in real
 seconds, the clock period divided by ``speed``) and the retry of a failed bus rebuild
-(0.5 s).
+(0.5 s). On a scaled clock a heartbeat wake later than ``stall_s`` (4 ms of real time) is a
+stall of the process (the simulator): it is recorded in the clock's
+:class:`~devices.exo.stalls.StallLog` (:attr:`ExoDriver.stalls`), and stalled clock time
+(recorded by this driver or by a controller twin on the same clock) is not counted as
+controller silence; the twin's watchdog leaves it out of the heartbeat age likewise.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ from devices.core import (
     DeviceError,
     Driver,
     MissingDependencyError,
+    RealClock,
     Sample,
     SampleSink,
     StreamStats,
@@ -98,6 +103,8 @@ from .codec import (
     stream_of,
 )
 from .safety import CommandRefused, ExoLimits, Gait, ModeGate
+from .stalls import DEFAULT_STALL_S, StallDetector, stall_log
+from .wire import WireMessage
 
 __all__ = ["STREAMS", "ExoDriver", "ExoState"]
 
@@ -268,6 +275,11 @@ class ExoDriver(Driver):
         self._counter_lock = threading.Lock()
         self._speed = float(getattr(self.clock, "speed", 1.0)) or 1.0
         self._epoch = getattr(self.clock, "epoch", 0)
+        self.stall_s = DEFAULT_STALL_S
+        """On a scaled clock, a heartbeat wake later than this (real time, s) is a stall of
+        the simulator: its clock time is not controller silence (see the module docstring)."""
+        self.stalls = 0
+        self._stall_log = stall_log(self.clock)
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -408,13 +420,21 @@ class ExoDriver(Driver):
         # The heartbeat rate is in the clock's time (a dry run at --speed N beats N x faster in
         # real time), because the controller's watchdog measures heartbeat age on that clock.
         period = 1.0 / (self.heartbeat_hz * self._speed)
+        heartbeats = [encode(HostHeartbeat(counter)) for counter in range(16)]
+        scaled = not (isinstance(self.clock, RealClock) and self._speed == 1.0)
+        stalls = StallDetector(self._stall_log, self._speed, self.stall_s) if scaled else None
         start = time.monotonic()
         k = 0
         while not self._hb_stop.is_set():
             if not self._hb_paused.is_set() and not self._controller_silent:
-                frame = encode(HostHeartbeat(self._next_counter("hb")))
+                frame = heartbeats[self._next_counter("hb")]
                 if self._send_frame(frame.arbitration_id, frame.data):
                     self.last_heartbeat_ns = self.clock.now_ns()
+            if stalls is not None and k:  # how late the heartbeat went out
+                now = self.clock.now_ns()
+                late_ns = int((time.monotonic() - (start + k * period)) * self._speed * 1e9)
+                if stalls.wake(now - late_ns, now):
+                    self.stalls += 1
             try:
                 self._supervise()
             except Exception:
@@ -456,7 +476,10 @@ class ExoDriver(Driver):
             self._epoch = epoch
             if not self._controller_silent:
                 self._last_rx_ns = max(self._last_rx_ns, now)
-        silent_s = (now - self._last_rx_ns) / 1e9
+        silent_ns = now - self._last_rx_ns
+        if silent_ns > 50_000_000:  # leave out the simulator's stalls (none on a real clock)
+            silent_ns -= self._stall_log.excluded(self._last_rx_ns, now)
+        silent_s = silent_ns / 1e9
         if not self._controller_silent and silent_s > self.silence_timeout_s:
             self._controller_silent = True
             reason = f"no frame from the controller for {silent_s * 1e3:.0f} ms"
@@ -501,7 +524,7 @@ class ExoDriver(Driver):
 
     # ------------------------------------------------------------------ send / receive
     def _send_frame(self, arbitration_id: int, data: bytes) -> bool:
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        msg = WireMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         with self._bus_lock:
             bus = self._bus
             if bus is None:
@@ -518,6 +541,7 @@ class ExoDriver(Driver):
 
     def _on_frame(self, msg: can.Message) -> None:
         now = self.clock.now_ns()
+        wall = time.time()  # read together with now: the bus time stamp's reference
         result = self._decoder.decode_message(msg)
         kind = type(result)  # the decoder returns these exact classes
         if kind is LegTelemetry:
@@ -545,16 +569,17 @@ class ExoDriver(Driver):
         else:  # our own frames echoed by the bus, or another host: not streamed
             return
         if self._running.is_set():
-            self._emit_message(result, now, msg.timestamp)
+            self._emit_message(result, now, msg.timestamp, wall)
 
-    def _emit_message(self, msg: ExoMessage, now: int, bus_time_s: float | None) -> None:
+    def _emit_message(self, msg: ExoMessage, now: int, bus_time_s: float | None,
+                      wall_s: float | None = None) -> None:
         stream = stream_of(msg)
         data = record_of(msg)
         if isinstance(msg, FaultReport):
             data["source"] = "controller"
         publish = now
         if bus_time_s:  # its real age, in clock time
-            age_s = time.time() - bus_time_s
+            age_s = (time.time() if wall_s is None else wall_s) - bus_time_s
             if 0.0 <= age_s < 1.0:
                 publish = now - int(age_s * self._speed * 1e9)
         self.emit(stream, data, counter=msg.counter, device_time_ns=publish, log_time_ns=now)

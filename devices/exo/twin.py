@@ -8,15 +8,46 @@ Control loop
 One thread runs the loop at ``loop_hz`` (>= 500 Hz) with phase-locked deadlines: tick ``k`` is
 due at ``start + k * period`` (never a sum of sleeps, so errors do not accumulate); a tick that
 starts a whole period late skips the missed deadlines and keeps the phase. Each tick's
-lateness against its deadline is recorded (:meth:`ExoControllerTwin.timing_summary`). Each tick:
+lateness against its deadline is recorded (:meth:`ExoControllerTwin.timing_summary`).
 
-1. drain the received host frames (heartbeat, command, gains) and apply them;
+Timing modes. On a :class:`~devices.core.RealClock` (speed 1) the loop sleeps until
+``spin_s`` before each deadline and busy-waits the rest, and each tick runs at the clock time
+it actually starts, as on the hardware. On any other clock (a shared
+:class:`~devices.core.ScaledClock` of a dry run) it never busy-waits: it wakes with
+``clock.sleep_until`` and, when the loop period in real time (``1 / (loop_hz * speed)``) is
+shorter than ``min_wake_s``, computes the ticks of ``min_wake_s`` of real time per wake
+(``floor(min_wake_s * speed * loop_hz)``; a late wake catches up the ticks of up to
+``max_catch_up_s`` of real time, older missed ticks are skipped). Every tick then
+runs at its own deadline (exact ``dt``, telemetry exactly on its schedule) and sees exactly
+the host frames that had arrived by that deadline: each received frame is dated on the
+clock from its bus time stamp (its real age times the clock's speed), so batching never
+makes a heartbeat look older or younger than it is. On a ``virtual`` bus every frame the
+twin sends carries the bus (wall) time of its tick (``preserve_timestamps``), so the host's
+publish times are the ticks' times, batched or not. Every safety time of the controller
+(watchdog, heartbeat age, fault times, the silent window) is on the twin's clock, the one
+shared with the driver; a :meth:`~devices.core.ScaledClock.skip` (an idle jump) restarts
+the schedule and does not count as heartbeat silence.
+
+Simulator stalls. A scaled clock runs on while the process is stalled (a virtual machine's
+pause, a thread waiting for the GIL), and at ``--speed N`` a stall of ``s`` real seconds is
+``N s`` of clock time in which nothing ran: at 8x a 10 ms stall is 80 ms without a
+heartbeat, beyond the 60 ms watchdog. On a scaled clock the heartbeat age therefore leaves
+out the stalls recorded in the clock's :class:`~devices.exo.stalls.StallLog`: by this loop
+(a wake later than ``stall_s`` of real time, :attr:`ExoControllerTwin.stalls`; the stalled
+ticks are still computed, up to ``max_catch_up_s``, yielding to the other threads every 64
+ticks) and by the host's heartbeat loop when it shares the clock. A host that
+stops sending (dead, paused, withholding) records no stall and still trips the watchdog
+after 60 ms of clock time; on a :class:`~devices.core.RealClock` nothing is left out. Each
+tick:
+
+1. apply the host frames (heartbeat, command, gains) that had arrived by the tick's time;
 2. **watchdog**, every tick: while the drive is enabled, no valid heartbeat (good checksum and
    an advancing counter) for ``watchdog_timeout_s`` (60 ms) latches ``heartbeat_lost``;
 3. per leg: the knee state (from the :class:`~devices.subject.SimulatedSubject` when given,
    else from a rigid shank model), the torque law of ``biomech.exo`` (an ``ExoLaw`` built from
    the received mode, gains and torque limit, ``pd_gravity`` with the subject's kneeling-DIP
-   links or the preset's), the clamp, a first-order motor torque lag (2 ms) and a thermal
+   links or the preset's; evaluated on floats by :func:`scalar_law`, the same arithmetic),
+   the clamp, a first-order motor torque lag (2 ms) and a thermal
    model (heats with torque^2, cools to ambient);
 4. fault checks: over-velocity (knee speed above the commanded velocity limit, itself at most
    16.2 rad/s), over-torque (measured above the torque limit plus a margin; after the limit is
@@ -24,7 +55,7 @@ lateness against its deadline is recorded (:meth:`ExoControllerTwin.timing_summa
    faults. A fault zeroes both motors in the same tick (drive disabled, as the real
    controller drops the enable pin), sets the mode off and latches until the host clears it;
 5. the torque goes to the body: ``subject.set_exo_torque(left + right)`` (the subject is
-   advanced in real time when the twin owns it), or into the shank models;
+   advanced to the tick's clock time when the twin owns it), or into the shank models;
 6. telemetry per leg at ``telemetry_hz`` (200 Hz), status at ``status_hz`` (20 Hz) and after
    every host command, fault reports at once and at 10 Hz while latched.
 
@@ -45,6 +76,7 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
@@ -56,6 +88,7 @@ from biomech.presets import body_model, default_exo_law
 from devices.core import Clock, DeviceError, FaultPlan, RealClock, Twin
 
 from .codec import (
+    FRAME_IDS,
     CanFrame,
     ControllerState,
     ControllerStatus,
@@ -68,20 +101,24 @@ from .codec import (
     HostHeartbeat,
     Leg,
     LegFault,
-    LegTelemetry,
     Mode,
     RollingCounter,
     encode,
+    telemetry_encoder,
 )
+from .stalls import DEFAULT_STALL_S, StallDetector, stall_log
+from .wire import WireMessage
 
 if TYPE_CHECKING:
     from devices.subject import SimulatedSubject
 
-__all__ = ["ControllerConfig", "ExoControllerTwin", "LegSnapshot", "MotorModel", "ShankModel"]
+__all__ = ["ControllerConfig", "ExoControllerTwin", "LegSnapshot", "MotorModel", "ShankModel",
+           "scalar_law"]
 
 log = logging.getLogger(__name__)
 
 LEGS = (Leg.LEFT, Leg.RIGHT)
+_TORQUE_MODES = frozenset(mode for mode in Mode if mode.applies_torque)
 
 
 @dataclass
@@ -110,7 +147,18 @@ class ControllerConfig:
         Thermal model ``dT/dt = a tau^2 - (T - T_amb) / tau_th``; the default ``a`` gives a
         steady-state rise of about 85 degC at a continuous 35 N m.
     spin_s : float
-        The loop sleeps until this long before a deadline, then busy-waits (real clock only).
+        The loop sleeps until this long before a deadline, then busy-waits (real clock at
+        speed 1 only).
+    min_wake_s : float
+        Shortest real time between two wakes of the loop on any other clock, s: the ticks
+        due meanwhile are computed together, each at its own deadline.
+    max_catch_up_s : float
+        On any other clock, a late wake still computes the ticks due over this much real
+        time (each at its deadline: no telemetry is lost); older ones are skipped, s.
+    stall_s : float
+        On any other clock, a wake later than this much real time means the process (the
+        whole simulator, host included) stalled; the stalled clock time is not counted in
+        the heartbeat age, s (0 disables). See the module docstring.
     max_rx_per_tick : int
         Received frames handled per tick at most (the rest wait for the next tick).
     """
@@ -128,6 +176,9 @@ class ControllerConfig:
     thermal_time_constant_s: float = 300.0
     heating_c_per_nm2_s: float = 2.3e-4
     spin_s: float = 0.0002
+    min_wake_s: float = 0.008
+    max_catch_up_s: float = 0.25
+    stall_s: float = DEFAULT_STALL_S
     max_rx_per_tick: int = 64
 
     def __post_init__(self) -> None:
@@ -142,6 +193,12 @@ class ControllerConfig:
                      "thermal_time_constant_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
+        if not 0 <= self.min_wake_s <= 0.01:
+            raise ValueError(f"min_wake_s must lie in [0, 0.01] s, got {self.min_wake_s}")
+        if not 0 <= self.max_catch_up_s <= 1.0:
+            raise ValueError(f"max_catch_up_s must lie in [0, 1] s, got {self.max_catch_up_s}")
+        if not 0 <= self.stall_s <= 0.1:
+            raise ValueError(f"stall_s must lie in [0, 0.1] s, got {self.stall_s}")
 
 
 @dataclass
@@ -176,12 +233,13 @@ class ShankModel:
             return
         steps = max(1, math.ceil(dt / 5e-4))
         h = dt / steps
+        torque = exo_torque_nm + self.external_torque_nm
+        b, k, inertia = self.damping_nms_per_rad, self.stiffness_nm_per_rad, self.inertia_kgm2
+        angle, velocity = self.angle_rad, self.velocity_rad_s
         for _ in range(steps):
-            acc = (exo_torque_nm + self.external_torque_nm
-                   - self.damping_nms_per_rad * self.velocity_rad_s
-                   - self.stiffness_nm_per_rad * self.angle_rad) / self.inertia_kgm2
-            self.velocity_rad_s += acc * h
-            self.angle_rad += self.velocity_rad_s * h
+            velocity += (torque - b * velocity - k * angle) / inertia * h
+            angle += velocity * h
+        self.angle_rad, self.velocity_rad_s = angle, velocity
 
 
 @dataclass
@@ -238,7 +296,7 @@ class _LegState:
     command: float = 0.0
     faults: LegFault = LegFault.NONE
     counter: RollingCounter = field(default_factory=RollingCounter)
-    frozen: LegTelemetry | None = None
+    frozen: tuple[Any, ...] | None = None  # the last telemetry values sent (stuck fault)
 
 
 @dataclass(frozen=True)
@@ -250,6 +308,62 @@ class FaultEvent:
     leg: Leg
     value: float
     limit: float
+
+
+def _clamp(torque: float, limit: float) -> float:
+    """:func:`biomech.exo.clamp_torque` on a float: NaN -> 0, clipped to +-limit."""
+    if torque != torque:  # NaN
+        return 0.0
+    return min(max(torque, -limit), limit)
+
+
+LegLaw = Callable[[float, float, float], float]
+"""Per-leg torque [N m] from the knee angle [rad], knee velocity [rad/s] and hip angle [rad]."""
+
+
+def scalar_law(law: ExoLaw) -> LegLaw:
+    """``law.per_leg_torque`` on plain floats, for the control loop.
+
+    :meth:`biomech.exo.ExoLaw.per_leg_torque` works on arrays; on the two scalars of a leg
+    its NumPy overhead (tens of microseconds per call) would dominate a 500 Hz loop. This is
+    the same arithmetic, term for term, on floats (``math.sin`` for ``np.sin``), clamped like
+    :func:`biomech.exo.clamp_torque`; the tests check it against ``ExoLaw`` for every mode. A
+    mode it does not know falls back to ``ExoLaw`` itself.
+    """
+    limit = float(law.limit)
+    if limit < 0:
+        raise ValueError(f"torque limit must be non-negative, got {limit}")
+    if law.mode in ("off", "transparent"):
+        return lambda knee, knee_velocity, hip: 0.0
+    if law.mode == "stiffness":
+        k_r = law.k_r
+
+        def stiffness(knee: float, knee_velocity: float, hip: float) -> float:
+            return _clamp(-k_r * knee, limit)
+
+        return stiffness
+    if law.mode == "pd_gravity" and law.body is not None:
+        b, k_p, k_d, gamma, gravity = law.body, law.k_p, law.k_d, law.gamma, law.gravity
+        sin = math.sin
+
+        def pd_gravity(knee: float, knee_velocity: float, hip: float) -> float:
+            try:
+                load = 0.5 * b.hat_mass * (b.thigh_length * sin(knee) - b.hat_com * sin(hip))
+            except ValueError:  # an infinite angle: np.sin gives NaN, the clamp then 0
+                return 0.0
+            load = load + b.thigh_mass * b.thigh_com * sin(knee)
+            return _clamp(-k_p * knee - k_d * knee_velocity - gamma * gravity * load, limit)
+
+        return pd_gravity
+    size = max(law.knee_index, law.hip_index) + 1
+
+    def fallback(knee: float, knee_velocity: float, hip: float) -> float:
+        q, qd = np.zeros(size), np.zeros(size)
+        q[law.hip_index] = hip
+        q[law.knee_index], qd[law.knee_index] = knee, knee_velocity
+        return float(clamp_torque(law.per_leg_torque(q, qd), limit))
+
+    return fallback
 
 
 def _kneeling_body(subject: SimulatedSubject | None) -> KneelingBody:
@@ -373,6 +487,14 @@ class ExoControllerTwin(Twin):
         self._velocity_limit = PEAK_VELOCITY_RAD_S
         self._gains = HostGains()
         self._law = ExoLaw(mode="off")
+        self._leg_law: LegLaw = scalar_law(self._law)
+        self._rx: deque[tuple[int, can.Message]] = deque()  # (arrival clock time ns, frame)
+        self._speed = float(getattr(self.clock, "speed", 1.0)) or 1.0
+        scaled = not (isinstance(self.clock, RealClock) and self._speed == 1.0)
+        self._stall_log = stall_log(self.clock) if scaled and cfg.stall_s > 0 else None
+        self._suspicious_age_ns = int(cfg.watchdog_timeout_s * 1e9) // 2
+        self._wall_ref = self._tick_wall = time.time()  # wall time at clock time _clock_ref
+        self._clock_ref = 0
         self._fault: FaultEvent | None = None
         self._fault_log: list[FaultEvent] = []
         self._pending_reports: deque[FaultEvent] = deque()
@@ -383,6 +505,10 @@ class ExoControllerTwin(Twin):
         self._rejected = False
         self._status_due = False
         self._legs = {leg: _LegState(leg, self._new_motor(), ShankModel()) for leg in LEGS}
+        self._leg_list = tuple(self._legs.values())
+        self._telemetry_encoders = tuple(
+            (FRAME_IDS["LegTelemetryLeft" if leg == Leg.LEFT else "LegTelemetryRight"],
+             telemetry_encoder(leg)) for leg in self._legs)
         self._counters = {"status": RollingCounter(), "fault": RollingCounter()}
 
         # timing
@@ -401,6 +527,10 @@ class ExoControllerTwin(Twin):
         self.tx_errors = 0
         self.rx_errors = 0
         self.tx_dropped = 0
+        self.telemetry_skipped = 0
+        """Telemetry frames never made because the loop fell behind their slot."""
+        self.stalls = 0
+        """Wakes later than ``stall_s`` on a scaled clock (simulator stalls) this loop saw."""
         self.zero_torque_ns: int | None = None
         """Host time at which the last fault zeroed the torque."""
 
@@ -421,9 +551,11 @@ class ExoControllerTwin(Twin):
         """Open the bus and start the control loop; returns once the loop runs."""
         if self._thread is not None and self._thread.is_alive():
             return
+        kwargs = dict(self.bus_kwargs)
+        if self.interface == "virtual":  # frames keep the bus time of their tick (_send)
+            kwargs.setdefault("preserve_timestamps", True)
         try:
-            self._bus = can.Bus(interface=self.interface, channel=self.channel,
-                                **self.bus_kwargs)
+            self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise DeviceError(f"exo twin {self.name!r}: cannot open {self.interface} channel "
                               f"{self.channel!r}: {exc}") from exc
@@ -574,8 +706,7 @@ class ExoControllerTwin(Twin):
     def _run(self) -> None:
         cfg = self.config
         period = int(round(1e9 / cfg.loop_hz))
-        precise = isinstance(self.clock, RealClock)
-        spin_ns = int(cfg.spin_s * 1e9)
+        speed = float(getattr(self.clock, "speed", 1.0))
         t0 = self.clock.now_ns()
         with self._lock:
             self._start_ns = self._last_tick_ns = self._subject_t_ns = t0
@@ -585,19 +716,27 @@ class ExoControllerTwin(Twin):
                 begin = t0 + int(plan.disconnect_after_s * 1e9)
                 self._silent = (begin, begin + int(plan.reconnect_after_s * 1e9))
         self._ready.set()
+        if isinstance(self.clock, RealClock) and speed == 1.0:
+            self._run_precise(t0, period)
+        else:
+            batch = max(1, int(cfg.min_wake_s * speed * cfg.loop_hz))
+            self._run_scaled(t0, period, batch,
+                             max(batch, int(cfg.max_catch_up_s * speed * cfg.loop_hz)))
+
+    def _run_precise(self, t0: int, period: int) -> None:
+        """Real clock: sleep, busy-wait the last ``spin_s``, tick at the actual time."""
+        spin_ns = int(self.config.spin_s * 1e9)
         k = 0
         while not self._stop.is_set():
             k += 1
             deadline = t0 + k * period
-            if precise:
-                remaining = deadline - self.clock.now_ns()
-                if remaining > spin_ns:
-                    time.sleep((remaining - spin_ns) / 1e9)
-                while self.clock.now_ns() < deadline:
-                    pass
-            else:
-                self.clock.sleep_until(deadline)
+            remaining = deadline - self.clock.now_ns()
+            if remaining > spin_ns:
+                time.sleep((remaining - spin_ns) / 1e9)
+            while self.clock.now_ns() < deadline:
+                pass
             now = self.clock.now_ns()
+            self._wall_ref, self._clock_ref = time.time(), now
             late = now - deadline
             with self._lock:
                 self._lateness_ns.append(late)
@@ -605,19 +744,79 @@ class ExoControllerTwin(Twin):
                     skipped = late // period
                     k += skipped
                     self.missed_ticks += skipped
-                try:
-                    self._tick(now)
-                except Exception:  # the loop must survive: latch a fault, zero torque
-                    self.tick_errors += 1
-                    log.exception("exo twin %s: control tick failed", self.name)
-                    self._latch(now, FaultCode.INTERNAL, Leg.NONE, 0.0, 0.0)
-                    self._zero_all()
-                self.ticks += 1
+                self._receive(now)
+                self._safe_tick(now)
+
+    def _run_scaled(self, t0: int, period: int, batch: int, catch_up: int) -> None:
+        """Any other clock: wake every ``batch`` ticks, run each tick at its own deadline.
+
+        A late wake computes up to ``catch_up`` due ticks (older ones are skipped, counted in
+        :attr:`missed_ticks`). The lateness recorded for each tick is that of its wake
+        against the newest deadline due.
+        """
+        clock = self.clock
+        epoch = getattr(clock, "epoch", 0)
+        stalls = (StallDetector(self._stall_log, self._speed, self.config.stall_s)
+                  if self._stall_log is not None else None)
+        k = 0  # ticks done
+        while not self._stop.is_set():
+            wake = t0 + (k + batch) * period
+            clock.sleep_until(wake)
+            now = clock.now_ns()
+            self._wall_ref, self._clock_ref = time.time(), now
+            with self._lock:
+                if getattr(clock, "epoch", 0) != epoch:  # the clock skipped idle time
+                    epoch = getattr(clock, "epoch", 0)
+                    self._on_clock_skip(now)
+                    t0, k = now - period, 0
+                elif stalls is not None and stalls.wake(wake, now):
+                    self.stalls += 1
+                due = (now - t0) // period  # the newest tick due
+                if due <= k:
+                    continue
+                self._receive(now)
+                if due - k > catch_up:  # fell far behind: skip the oldest, keep the phase
+                    self.missed_ticks += due - k - catch_up
+                    k = due - catch_up
+                late = now - (t0 + due * period)
+                for tick in range(k + 1, due + 1):
+                    self._lateness_ns.append(late)
+                    self._safe_tick(t0 + tick * period)
+                    if not (due - tick) % 64 and tick < due:  # catching up: let the host run
+                        self._lock.release()
+                        time.sleep(0)
+                        self._lock.acquire()
+                k = due
+
+    def _on_clock_skip(self, now: int) -> None:
+        """The clock jumped over idle time: neither heartbeat silence nor a stall."""
+        last = self._last_heartbeat_ns
+        if last is not None and self._last_tick_ns - last <= self.config.watchdog_timeout_s * 1e9:
+            self._last_heartbeat_ns = now - (self._last_tick_ns - last)
+        self._rx = deque((now, msg) for _, msg in self._rx)
+        self._last_tick_ns = now - int(round(1e9 / self.config.loop_hz))
+        # the output schedules restart now (nothing was skipped), the subject goes on from now
+        self._next_telemetry_ns = max(self._next_telemetry_ns, now)
+        self._next_status_ns = max(self._next_status_ns, now)
+        self._next_fault_ns = max(self._next_fault_ns, now)
+        self._subject_t_ns = now
+
+    def _safe_tick(self, now: int) -> None:
+        try:
+            self._tick(now)
+        except Exception:  # the loop must survive: latch a fault, zero torque
+            self.tick_errors += 1
+            log.exception("exo twin %s: control tick failed", self.name)
+            self._latch(now, FaultCode.INTERNAL, Leg.NONE, 0.0, 0.0)
+            self._zero_all()
+        self.ticks += 1
 
     def _tick(self, now: int) -> None:
         cfg = self.config
         dt = min(max((now - self._last_tick_ns) / 1e9, 0.0), 0.05)
         self._last_tick_ns = now
+        # the tick's time as a bus (wall) time: what its frames are stamped with
+        self._tick_wall = self._wall_ref - (self._clock_ref - now) / self._speed / 1e9
         silent = self._silent is not None and self._silent[0] <= now < self._silent[1]
         self._drain(now, silent)
 
@@ -636,16 +835,30 @@ class ExoControllerTwin(Twin):
             self._transmit(now)
 
     def _heartbeat_age_s(self, now: int) -> float:
-        if self._last_heartbeat_ns is None:
+        """Clock time since the last valid heartbeat, simulator stalls left out, s."""
+        last = self._last_heartbeat_ns
+        if last is None:
             return math.inf
-        return max(now - self._last_heartbeat_ns, 0) / 1e9
+        age = now - last
+        if self._stall_log is not None and age > self._suspicious_age_ns:
+            age -= self._stall_log.excluded(last, now)
+        return max(age, 0) / 1e9
 
     # ------------------------------------------------------------------ receive
-    def _drain(self, now: int, silent: bool) -> None:
+    def _receive(self, now: int) -> None:
+        """Move every frame waiting on the bus into the receive queue, dated on the clock.
+
+        A frame's arrival is ``now`` minus its real age (from its bus time stamp: the send
+        time on ``virtual``, the kernel receive time on socketcan) times the clock's speed,
+        never later than ``now``; without a plausible time stamp it is ``now``.
+        """
         bus = self._bus
         if bus is None:
             return
-        for _ in range(self.config.max_rx_per_tick):
+        speed_ns = self._speed * 1e9
+        wall = time.time()
+        rx = self._rx
+        while True:
             try:
                 msg = bus.recv(0.0)
             except can.CanError:
@@ -653,6 +866,16 @@ class ExoControllerTwin(Twin):
                 return
             if msg is None:
                 return
+            age = wall - msg.timestamp if msg.timestamp else -1.0
+            rx.append((now - int(age * speed_ns) if 0.0 <= age < 1.0 else now, msg))
+
+    def _drain(self, now: int, silent: bool) -> None:
+        """Apply the received frames that had arrived by ``now`` (``max_rx_per_tick`` at most)."""
+        rx = self._rx
+        for _ in range(self.config.max_rx_per_tick):
+            if not rx or rx[0][0] > now:
+                return
+            msg = rx.popleft()[1]
             if silent:
                 continue
             result = self._decoder.decode_message(msg)
@@ -726,6 +949,7 @@ class ExoControllerTwin(Twin):
                            hip_index=self._hip_index, k_r=g.k_r, k_p=g.k_p, k_d=g.k_d,
                            gamma=min(max(g.gamma, 0.0), 1.0), body=self._body, legs=1,
                            limit=self._torque_limit)
+        self._leg_law = scalar_law(self._law)
 
     # ------------------------------------------------------------------ faults
     def _latch(self, now: int, code: FaultCode, leg: Leg, value: float, limit: float) -> None:
@@ -758,20 +982,23 @@ class ExoControllerTwin(Twin):
     def _control(self, now: int, dt: float) -> None:
         cfg = self.config
         subject = self.subject
+        legs = self._leg_list
+        hip = 0.0  # the shank model has no hip: the law sees it upright
         if subject is not None:
             with self._subject_lock:
                 x = subject.sagittal.x
                 n = subject.sagittal.n
-                q, qd = x[:n].copy(), x[n:].copy()
-            for state in self._legs.values():
-                state.angle, state.velocity = float(q[self._knee_index]), \
-                    float(qd[self._knee_index])
+                knee, knee_velocity = float(x[self._knee_index]), float(x[n + self._knee_index])
+                hip = float(x[self._hip_index])
+            for state in legs:
+                state.angle, state.velocity = knee, knee_velocity
         else:
-            for state in self._legs.values():
-                state.angle, state.velocity = state.shank.angle_rad, state.shank.velocity_rad_s
+            for state in legs:
+                shank = state.shank
+                state.angle, state.velocity = shank.angle_rad, shank.velocity_rad_s
 
         drive_on = self._state == ControllerState.ENABLED
-        torque_on = drive_on and self._mode.applies_torque
+        torque_on = drive_on and self._mode in _TORQUE_MODES
         limit = self._torque_limit
         # over-torque envelope: follows a raised limit at once, a lowered one with twice the
         # motor lag (the measured torque needs that long to come down)
@@ -780,32 +1007,31 @@ class ExoControllerTwin(Twin):
         else:
             decay = math.exp(-dt / (2.0 * cfg.motor_time_constant_s))
             self._torque_envelope = limit + (self._torque_envelope - limit) * decay
-        for state in self._legs.values():
-            if torque_on:
-                if subject is None:
-                    q = np.array([state.angle, 0.0])
-                    qd = np.array([state.velocity, 0.0])
-                command = float(clamp_torque(self._law.per_leg_torque(q, qd), limit))
-            else:
-                command = 0.0
+        law = self._leg_law
+        for state in legs:
+            command = _clamp(law(state.angle, state.velocity, hip), limit) if torque_on else 0.0
             state.command = command
             state.motor.step(command, drive_on, dt)
 
-        for state in self._legs.values():
-            speed = abs(state.velocity)
-            if drive_on and speed > self._velocity_limit:
-                self._latch(now, FaultCode.OVER_VELOCITY, state.leg, speed, self._velocity_limit)
-            torque = abs(state.motor.torque_nm)
-            ceiling = self._torque_envelope + cfg.torque_margin_nm
-            if drive_on and torque > ceiling:
-                self._latch(now, FaultCode.OVER_TORQUE, state.leg, torque, ceiling)
-            if (state.motor.temperature_c > cfg.over_temperature_c
-                    and not state.faults & LegFault.OVER_TEMPERATURE):
-                self._latch(now, FaultCode.OVER_TEMPERATURE, state.leg,
-                            state.motor.temperature_c, cfg.over_temperature_c)
+        velocity_limit = self._velocity_limit
+        ceiling = self._torque_envelope + cfg.torque_margin_nm
+        hot = cfg.over_temperature_c
+        for state in legs:  # a latch zeroes both motors: the next leg sees that
+            motor = state.motor
+            if drive_on:
+                speed = abs(state.velocity)
+                if speed > velocity_limit:
+                    self._latch(now, FaultCode.OVER_VELOCITY, state.leg, speed, velocity_limit)
+                torque = abs(motor.torque_nm)
+                if torque > ceiling:
+                    self._latch(now, FaultCode.OVER_TORQUE, state.leg, torque, ceiling)
+            if motor.temperature_c > hot and not state.faults & LegFault.OVER_TEMPERATURE:
+                self._latch(now, FaultCode.OVER_TEMPERATURE, state.leg, motor.temperature_c, hot)
 
-        total = sum(state.motor.torque_nm for state in self._legs.values())
         if subject is not None:
+            total = 0.0
+            for state in legs:
+                total += state.motor.torque_nm
             with self._subject_lock:
                 subject.set_exo_torque(total)
                 if self.advance_subject:
@@ -817,7 +1043,7 @@ class ExoControllerTwin(Twin):
                         subject.advance(int(steps))
                         self._subject_t_ns += int(steps) * subject.dt_ns
         else:
-            for state in self._legs.values():
+            for state in legs:
                 state.shank.step(state.motor.torque_nm, dt)
 
     # ------------------------------------------------------------------ transmit
@@ -825,19 +1051,24 @@ class ExoControllerTwin(Twin):
         cfg = self.config
         plan = self.faults
         if now >= self._next_telemetry_ns:
-            self._next_telemetry_ns = self._advance(self._next_telemetry_ns, now,
-                                                    cfg.telemetry_hz)
+            due = self._next_telemetry_ns
+            self._next_telemetry_ns = self._advance(due, now, cfg.telemetry_hz)
+            slots = (self._next_telemetry_ns - due) // int(round(1e9 / cfg.telemetry_hz))
+            if slots > 1:  # fell behind: those telemetry frames are never sent
+                self.telemetry_skipped += (slots - 1) * len(self._legs)
             stuck = (plan.stuck_after_s is not None
                      and now - self._start_ns >= plan.stuck_after_s * 1e9)
-            for state in self._legs.values():
+            for state, (frame_id, encoder) in zip(self._leg_list, self._telemetry_encoders,
+                                                  strict=True):
+                # LegTelemetry's values in frame order, encoded without building the message
                 if stuck and state.frozen is not None:
-                    msg = replace(state.frozen, counter=state.counter.next())
+                    values = (*state.frozen[:-1], state.counter.next())
                 else:
-                    msg = LegTelemetry(state.leg, state.angle, state.velocity, state.command,
-                                       state.motor.torque_nm, state.motor.temperature_c,
-                                       state.faults, state.counter.next())
-                    state.frozen = msg
-                self._send(encode(msg), lossy=True)
+                    motor = state.motor
+                    values = (state.angle, state.velocity, state.command, motor.torque_nm,
+                              motor.temperature_c, int(state.faults), state.counter.next())
+                    state.frozen = values
+                self._send_data(frame_id, encoder(values), lossy=True)
         while self._pending_reports:
             event = self._pending_reports.popleft()
             self._send_fault(event)
@@ -872,17 +1103,23 @@ class ExoControllerTwin(Twin):
         return due_ns
 
     def _send(self, frame: CanFrame, *, lossy: bool) -> None:
+        self._send_data(frame.arbitration_id, frame.data, lossy=lossy)
+
+    def _send_data(self, arbitration_id: int, data: bytes, *, lossy: bool) -> None:
         plan = self.faults
         if lossy and plan.dropout_prob and self._rng.random() < plan.dropout_prob:
             self.tx_dropped += 1
             return
-        data = bytearray(frame.data)
         if plan.corrupt_prob and self._rng.random() < plan.corrupt_prob:
-            data[self._rng.randrange(len(data))] ^= self._rng.randrange(1, 256)
-        msg = can.Message(arbitration_id=frame.arbitration_id, data=bytes(data),
+            damaged = bytearray(data)
+            damaged[self._rng.randrange(len(data))] ^= self._rng.randrange(1, 256)
+            data = bytes(damaged)
+        msg = WireMessage(timestamp=self._tick_wall, arbitration_id=arbitration_id, data=data,
                           is_extended_id=False)
-        if self._jitter is not None:
-            self._jitter.submit(msg, self._rng.uniform(0.0, plan.jitter_s))
+        if self._jitter is not None:  # jitter_s is clock time; the sender waits in real time
+            delay = self._rng.uniform(0.0, plan.jitter_s) / self._speed
+            msg.timestamp += delay
+            self._jitter.submit(msg, delay)
         else:
             self._bus_send(msg)
 

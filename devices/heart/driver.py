@@ -9,7 +9,9 @@ Lines are parsed with :class:`~devices.heart.pulsesensor.PulseLineParser` (visua
     counts received samples and the device time is ``index / sample_rate_hz``; a lost or
     corrupted line therefore shifts later device times by one sample period.
     ``publish_time_ns`` maps that device time to host time
-    (:class:`~devices.serial_util.DeviceTimeMapper`), giving evenly spaced stamps. Plotter
+    (:class:`~devices.serial_util.DeviceTimeMapper`, reset after a reconnect and a clock
+    skip), giving evenly spaced stamps; ``log_time_ns`` is the receive time of the read that
+    brought the line (lines read together share it). Plotter
     rows also carry the device's ``bpm_device`` and ``ibi_device_s``.
 ``device_beat``
     The microcontroller's own detector: ``bpm_device`` (beats/min) and ``ibi_device_s``
@@ -115,6 +117,7 @@ class HeartRateDriver(SerialStreamDriver):
         self._bad_base = 0
         self._skipped_base = 0
         self._mapper = DeviceTimeMapper(window=max(16, round(self.fs)))
+        self._clock_epoch = getattr(self.clock, "epoch", 0)
         self._buffer: deque[int] = deque(maxlen=max(2, round(window_s * self.fs)))
         self._index = 0
         self._next_analysis = 0
@@ -141,6 +144,10 @@ class HeartRateDriver(SerialStreamDriver):
         port.reset_input_buffer()  # stale lines from before the (re)connect
 
     def _on_bytes(self, data: bytes, t_ns: int) -> None:
+        epoch = getattr(self.clock, "epoch", 0)
+        if epoch != self._clock_epoch:  # a clock skip: the device time offset is new
+            self._clock_epoch = epoch
+            self._mapper.reset()
         for message in self._parser.feed(data):
             if getattr(message, "sensor", 0) != 0:
                 continue

@@ -9,7 +9,9 @@ Twin options: ``transport`` (``"pty"`` or ``"tcp"``), ``port`` (TCP port, 0 = fr
 ``link``, ``output_format`` (or ``format``: ``"visualizer"`` or ``"plotter"``), ``bpm``,
 ``sample_rate_hz`` (or ``rate``), ``report_every``, ``threshold``, ``seed``, ``faults`` (a
 mapping of :class:`~devices.core.FaultPlan` fields), ``ppg`` (a mapping of
-:class:`~devices.heart.ppg.PpgConfig` fields).
+:class:`~devices.heart.ppg.PpgConfig` fields), ``write_block_s`` and ``min_wake_s`` (clock time
+gathered into one write, shortest real time between writes, s; see
+:class:`~devices.serial_util.SerialTwin`).
 
 Building never imports pyserial: a missing pyserial surfaces as
 :class:`~devices.core.MissingDependencyError` from ``connect()``.
@@ -33,7 +35,8 @@ _DRIVER_KEYS = ("url", "baudrate", "sample_rate_hz", "window_s", "analysis_inter
                 "settle_s", "reconnect", "watchdog_s", "backoff_initial_s", "backoff_max_s",
                 "exclusive")
 _TWIN_KEYS = ("transport", "port", "link", "output_format", "bpm", "sample_rate_hz",
-              "report_every", "threshold", "seed", "faults", "ppg")
+              "report_every", "threshold", "seed", "faults", "ppg", "write_block_s",
+              "min_wake_s")
 
 
 def driver_from_config(name: str, options: Mapping[str, Any] | None,

@@ -24,7 +24,7 @@ from typing import Literal
 from devices.core import Clock, FaultPlan
 from devices.heart.ppg import PpgConfig, PpgGenerator
 from devices.heart.pulsesensor import encode_beat, encode_plotter, encode_signal
-from devices.serial_util import SerialTwin
+from devices.serial_util import DEFAULT_MIN_WAKE_S, DEFAULT_WRITE_BLOCK_S, SerialTwin
 
 __all__ = ["HeartRateTwin", "PlaygroundDetector"]
 
@@ -127,8 +127,9 @@ class HeartRateTwin(SerialTwin):
         Waveform model; its ``sample_rate_hz`` and ``bpm`` are overridden.
     threshold : int
         Detector threshold, counts.
-    transport, port, link, clock, faults
-        See :class:`~devices.serial_util.SerialTwin`.
+    transport, port, link, clock, faults, write_block_s, min_wake_s
+        See :class:`~devices.serial_util.SerialTwin` (lines go out in blocks of
+        ``write_block_s`` of clock time, 16 ms by default).
     seed : int
         Waveform seed (unless ``ppg`` gives one).
     """
@@ -140,9 +141,11 @@ class HeartRateTwin(SerialTwin):
                  ppg: PpgConfig | None = None, threshold: int = 550,
                  transport: Literal["pty", "tcp"] = "pty", port: int = 0,
                  link: str | Path | None = None, clock: Clock | None = None,
-                 faults: FaultPlan | None = None, seed: int = 0) -> None:
+                 faults: FaultPlan | None = None, seed: int = 0,
+                 write_block_s: float = DEFAULT_WRITE_BLOCK_S,
+                 min_wake_s: float = DEFAULT_MIN_WAKE_S) -> None:
         super().__init__(name, transport=transport, port=port, link=link, clock=clock,
-                         faults=faults)
+                         faults=faults, write_block_s=write_block_s, min_wake_s=min_wake_s)
         if output_format not in ("visualizer", "plotter"):
             raise ValueError(f"output_format must be 'visualizer' or 'plotter', "
                              f"got {output_format!r}")
@@ -185,6 +188,9 @@ class HeartRateTwin(SerialTwin):
 
     def _next_due_ns(self) -> int | None:
         return self._t0 + (self._n + 1) * self._period_ns
+
+    def _on_clock_skip(self, now_ns: int) -> None:
+        self._t0 = now_ns - self._n * self._period_ns  # the sample clock pauses
 
     def _keep_tail(self) -> int:
         return 2  # CR LF

@@ -39,7 +39,9 @@ Payload of an ``imu`` sample (SI units)
     Raw u32 device counter (also ``Sample.counter``) and its value in seconds.
 
 ``Sample.publish_time_ns`` is the device time mapped to host time with
-:class:`~devices.serial_util.DeviceTimeMapper`; ``log_time_ns`` is the host receive time.
+:class:`~devices.serial_util.DeviceTimeMapper`; ``log_time_ns`` is the host receive time of
+the read that brought the frame (frames read together share it). The mapper is reset after
+a reconnect and when the clock skips idle time.
 
 Mounting assumption
 -------------------
@@ -297,6 +299,7 @@ class ImuDriver(SerialStreamDriver):
         self._skipped_base = 0
         self.decode_errors = 0
         self._mapper = DeviceTimeMapper()
+        self._clock_epoch = getattr(self.clock, "epoch", 0)
         self._last_ticks: int | None = None
         self._tick_wraps = 0
 
@@ -461,6 +464,10 @@ class ImuDriver(SerialStreamDriver):
 
     # ------------------------------------------------------------------ stream
     def _on_bytes(self, data: bytes, t_ns: int) -> None:
+        epoch = getattr(self.clock, "epoch", 0)
+        if epoch != self._clock_epoch:  # a clock skip: the device time offset is new
+            self._clock_epoch = epoch
+            self._mapper.reset()
         data_format = self.data_format
         frames = self._parser.feed(data)
         if data_format is not None:
@@ -488,19 +495,21 @@ class ImuDriver(SerialStreamDriver):
         payload: dict[str, Any] = {"timestamp_ticks": ticks, "device_time_s": device_s}
         acc = sample.acceleration_mps2
         if acc is not None:
-            acc = (acc[0] * self.acc_sign, acc[1] * self.acc_sign, acc[2] * self.acc_sign)
-            payload.update(acc_x_mps2=acc[0], acc_y_mps2=acc[1], acc_z_mps2=acc[2])
+            sign = self.acc_sign
+            acc = (acc[0] * sign, acc[1] * sign, acc[2] * sign)
+            payload["acc_x_mps2"], payload["acc_y_mps2"], payload["acc_z_mps2"] = acc
         gyr = sample.angular_rate_rads
         if gyr is not None:
-            payload.update(gyr_x_rads=gyr[0], gyr_y_rads=gyr[1], gyr_z_rads=gyr[2])
+            payload["gyr_x_rads"], payload["gyr_y_rads"], payload["gyr_z_rads"] = gyr
         quat = sample.quat_wxyz
         if quat is not None:
-            payload.update(quat_w=quat[0], quat_x=quat[1], quat_y=quat[2], quat_z=quat[3])
+            payload["quat_w"], payload["quat_x"], payload["quat_y"], payload["quat_z"] = quat
             if acc is not None:
                 try:
                     ap, ml, vert = world_acceleration(acc, quat)
                 except ValueError:
                     ap = ml = vert = math.nan
-                payload.update(acc_ap_mps2=ap, acc_ml_mps2=ml, acc_vert_mps2=vert)
+                payload["acc_ap_mps2"], payload["acc_ml_mps2"], payload["acc_vert_mps2"] = (
+                    ap, ml, vert)
         self.emit(STREAM, payload, counter=ticks,
                   device_time_ns=self._mapper.update(device_s, t_ns), log_time_ns=t_ns)

@@ -14,7 +14,9 @@ Twin options: ``transport`` (``"pty"`` or ``"tcp"``), ``port`` (TCP port, 0 = fr
 ``gyr_noise_rads``, ``gyr_bias_rads``, ``acc_sign``, ``seed``, ``faults`` (a mapping of
 :class:`~devices.core.FaultPlan` fields), ``source`` (``"quiet"``: quiet-stance model, the
 default without a subject; ``"subject"``: a private
-:class:`~devices.subject.SimulatedSubject`).
+:class:`~devices.subject.SimulatedSubject`), ``write_block_s`` and ``min_wake_s`` (clock time
+gathered into one write, shortest real time between writes, s; see
+:class:`~devices.serial_util.SerialTwin`).
 
 Building never touches hardware nor imports pyserial: a missing pyserial surfaces as
 :class:`~devices.core.MissingDependencyError` from ``connect()``.
@@ -39,7 +41,7 @@ _DRIVER_KEYS = ("url", "baudrate", "probe_bauds", "rate_hz", "generation", "sens
 _TWIN_KEYS = ("transport", "port", "link", "generation", "rate_hz", "transmit_mask",
               "sensor_id", "model", "firmware", "serial_number", "start_streaming", "baudrate",
               "silent", "acc_noise_mps2", "gyr_noise_rads", "gyr_bias_rads", "acc_sign", "seed",
-              "faults", "source")
+              "faults", "source", "write_block_s", "min_wake_s")
 
 
 def driver_from_config(name: str, options: Mapping[str, Any] | None,

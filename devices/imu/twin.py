@@ -73,7 +73,7 @@ from devices.imu.lpbus import (
     string_reply,
     u32_reply,
 )
-from devices.serial_util import SerialTwin
+from devices.serial_util import DEFAULT_MIN_WAKE_S, DEFAULT_WRITE_BLOCK_S, SerialTwin
 
 __all__ = [
     "DEFAULT_POWER_ON_MASKS",
@@ -102,7 +102,13 @@ def _zero_chest() -> dict[str, float]:
 
 
 class ChestSource(Protocol):
-    """Where an IMU twin gets the chest kinematics (lab frame, SI units)."""
+    """Where an IMU twin gets the chest kinematics (lab frame, SI units).
+
+    A source may also offer ``at(t_ns) -> dict``: the kinematics at clock time ``t_ns``
+    (not after the clock's present). The twin then samples each frame at its own
+    scheduled time, also when it makes the frames of a write block at once; without it
+    every frame of a block gets :meth:`latest`.
+    """
 
     def latest(self) -> dict[str, float]:
         """Latest ``chest_acc_x/y/z`` [m/s^2, no gravity] and ``trunk_pitch/roll`` [rad]."""
@@ -173,8 +179,12 @@ class SubjectChestSource:
         self._inner = LatestFrameSource()
 
     def latest(self) -> dict[str, float]:
+        return self.at(self.clock.now_ns())
+
+    def at(self, t_ns: int) -> dict[str, float]:
+        """Advance the subject to clock time ``t_ns`` (never backwards) and sample it."""
         with self._lock:
-            now = self.clock.now_ns()
+            now = t_ns
             if self._t_ns is None:
                 self._t_ns = now - self.subject.dt_ns
             steps = (now - self._t_ns) // self.subject.dt_ns
@@ -226,7 +236,11 @@ class QuietStanceSource:
         return angle, accel
 
     def latest(self) -> dict[str, float]:
-        t = (self.clock.now_ns() - self._t0) / 1e9
+        return self.at(self.clock.now_ns())
+
+    def at(self, t_ns: int) -> dict[str, float]:
+        """The sway at clock time ``t_ns``."""
+        t = (t_ns - self._t0) / 1e9
         pitch, pitch_acc = self._angle(0, t)
         roll, roll_acc = self._angle(1, t)
         return {"chest_acc_x": -self.height * pitch_acc, "chest_acc_y": -self.height * roll_acc,
@@ -243,7 +257,9 @@ class _Settings:
 
 def _mat_t_vec(rows: Sequence[Sequence[float]], v: Sequence[float]) -> tuple[float, ...]:
     """``R^T v`` for a row-major 3x3 ``R``."""
-    return tuple(rows[0][i] * v[0] + rows[1][i] * v[1] + rows[2][i] * v[2] for i in range(3))
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    x, y, z = v
+    return (a * x + d * y + g * z, b * x + e * y + h * z, c * x + f * y + i * z)
 
 
 class ImuTwin(SerialTwin):
@@ -287,6 +303,10 @@ class ImuTwin(SerialTwin):
         +1: report specific force; -1: the opposite sign.
     seed : int
         Sensor-noise seed.
+    write_block_s, min_wake_s : float
+        Clock time of frames gathered into one write and shortest real time between two
+        writes, s (see :class:`~devices.serial_util.SerialTwin`); every frame keeps its own
+        timestamp and kinematics.
     """
 
     family = "imu"
@@ -301,9 +321,11 @@ class ImuTwin(SerialTwin):
                  serial_number: str = "TWIN-0001", start_streaming: bool = True,
                  baudrate: int | None = None, silent: bool = False,
                  acc_noise_mps2: float = 0.015, gyr_noise_rads: float = 0.003,
-                 gyr_bias_rads: float = 0.002, acc_sign: float = 1.0, seed: int = 0) -> None:
+                 gyr_bias_rads: float = 0.002, acc_sign: float = 1.0, seed: int = 0,
+                 write_block_s: float = DEFAULT_WRITE_BLOCK_S,
+                 min_wake_s: float = DEFAULT_MIN_WAKE_S) -> None:
         super().__init__(name, transport=transport, port=port, link=link, clock=clock,
-                         faults=faults)
+                         faults=faults, write_block_s=write_block_s, min_wake_s=min_wake_s)
         self.generation = Generation(generation)
         v1 = self.generation is Generation.V1
         self.source: ChestSource = source or QuietStanceSource(clock=self.clock, seed=seed)
@@ -498,6 +520,14 @@ class ImuTwin(SerialTwin):
     def _next_due_ns(self) -> int | None:
         return self._next_frame_ns if self.mode == "stream" and not self.silent else None
 
+    def _on_clock_skip(self, now_ns: int) -> None:
+        """The device pauses over skipped clock time: its counter goes on without a gap."""
+        if self._next_frame_ns is not None:
+            jump = max(now_ns - (self._next_frame_ns - self._period_ns), 0)
+            self._stream_t0 += jump
+            self._t_boot += jump
+            self._next_frame_ns += jump
+
     def _stream_due(self, now_ns: int) -> list[tuple[int, bytes]]:
         if self.mode != "stream" or self.silent or self._next_frame_ns is None:
             return []
@@ -530,7 +560,8 @@ class ImuTwin(SerialTwin):
         if self._last_sample is not None and self.injector.stuck((t_ns - self.t_start_ns) / 1e9):
             return dataclasses.replace(self._last_sample, timestamp_ticks=ticks,
                                        timestamp_s=ticks * tick_s)
-        chest = self.source.latest()
+        at = getattr(self.source, "at", None)
+        chest = at(t_ns) if at is not None else self.source.latest()
         sample = self._physics(chest, ticks, ticks * tick_s)
         self._last_sample = sample
         return sample
@@ -555,13 +586,14 @@ class ImuTwin(SerialTwin):
         gyr = _mat_t_vec(rows, omega_w)
         lin = _mat_t_vec(rows, acc_w)
         mag = _mat_t_vec(rows, _EARTH_FIELD_T)
-        with self._noise_lock:
+        sign, acc_noise, gyr_noise = self.acc_sign, self.acc_noise, self.gyr_noise
+        (sx, sy, sz), (wx, wy, wz), (bx, by, bz) = specific, gyr, self.gyr_bias
+        with self._noise_lock:  # the draws in this order: acc x, y, z, then gyro x, y, z
             gauss = self.rng.gauss
-            acc = tuple(self.acc_sign * (v + gauss(0.0, self.acc_noise)) for v in specific)
-            gyr = tuple(v + b + gauss(0.0, self.gyr_noise)
-                        for v, b in zip(gyr, self.gyr_bias, strict=True))
-        acc3 = (acc[0], acc[1], acc[2])
-        gyr3 = (gyr[0], gyr[1], gyr[2])
+            acc3 = (sign * (sx + gauss(0.0, acc_noise)), sign * (sy + gauss(0.0, acc_noise)),
+                    sign * (sz + gauss(0.0, acc_noise)))
+            gyr3 = (wx + bx + gauss(0.0, gyr_noise), wy + by + gauss(0.0, gyr_noise),
+                    wz + bz + gauss(0.0, gyr_noise))
         return ImuSample(
             timestamp_ticks=ticks, timestamp_s=t_s,
             acc_raw_mps2=acc3, acc_cal_mps2=acc3,

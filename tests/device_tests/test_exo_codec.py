@@ -202,6 +202,62 @@ def _frame(msg: codec.ExoMessage) -> tuple[int, bytes]:
     return frame.arbitration_id, frame.data
 
 
+# --------------------------------------------------------------------------- compiled layout
+# The per-frame packing runs on a layout compiled from the DBC; cantools is the reference.
+_MESSAGES = st.one_of(
+    st.builds(HostCommand, st.booleans(), st.sampled_from(list(Mode)), st.floats(0, 35),
+              st.floats(0, 16.2), st.booleans(), counters),
+    st.builds(HostGains, st.floats(0, 200), st.floats(0, 200), st.floats(0, 10),
+              st.floats(0, 1), counters),
+    st.builds(HostHeartbeat, counters),
+    st.builds(LegTelemetry, st.sampled_from([Leg.LEFT, Leg.RIGHT]), st.floats(-3, 3),
+              st.floats(-30, 30), st.floats(-50, 50), st.floats(-50, 50), st.floats(-10, 200),
+              st.integers(0, 7).map(LegFault), counters),
+    st.builds(ControllerStatus, st.sampled_from(list(ControllerState)),
+              st.sampled_from(list(Mode)), st.sampled_from(list(FaultCode)),
+              st.floats(0, 100), st.floats(0, 50), st.booleans(), counters, counters,
+              counters),
+    st.builds(FaultReport, st.sampled_from(list(FaultCode)), st.sampled_from(list(Leg)),
+              st.booleans(), st.floats(-400, 400), st.floats(-400, 400), counters),
+)
+
+
+@settings(max_examples=400)
+@given(_MESSAGES)
+def test_compiled_encoding_matches_cantools(msg: codec.ExoMessage) -> None:
+    assert encode(msg) == codec._encode_reference(msg)
+
+
+@settings(max_examples=400)
+@given(st.sampled_from(sorted(FRAME_IDS.values())), st.binary(min_size=8, max_size=8))
+def test_compiled_decoding_matches_cantools(arbitration_id: int, data: bytes) -> None:
+    layout = codec._layouts()[arbitration_id]
+    data = data[:layout.length]
+    expected = codec._decode_reference(arbitration_id, data)
+    expected.pop("Checksum")
+    got = codec._unpack(layout, data)
+    assert got == expected
+    assert [type(v) for v in got.values()] == [type(v) for v in expected.values()]
+    # the whole decoding, with a valid checksum: the message cantools' values give, or the
+    # same bad value
+    data = data[:-1] + bytes((frame_checksum(arbitration_id, data),))
+    expected = codec._decode_reference(arbitration_id, data)
+    signals = codec.database().get_message_by_frame_id(arbitration_id).signals
+    bad = [s.name for s in signals
+           if not float(s.minimum) - 1e-9 <= float(expected[s.name]) <= float(s.maximum) + 1e-9]
+    result = ExoDecoder().decode(arbitration_id, data)
+    if bad:
+        assert isinstance(result, DecodeError) and result.kind == "bad_value"
+        assert f".{bad[0]} = " in result.detail
+    else:
+        try:
+            reference: object = codec._from_signals(arbitration_id, expected)
+        except ValueError:
+            assert isinstance(result, DecodeError) and result.kind == "bad_value"
+        else:
+            assert result == reference
+
+
 # --------------------------------------------------------------------------- range checks
 @pytest.mark.parametrize(("msg", "signal"), [
     (HostCommand(True, Mode.STIFFNESS, 99.0, 10.0), "TorqueLimit"),

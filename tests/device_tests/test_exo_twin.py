@@ -5,6 +5,7 @@ Every test gets its own channel name (uuid), so buses never see each other's fra
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import uuid
@@ -12,6 +13,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import can
+import numpy as np
 import pytest
 
 from biomech.exo import stiffness_torque
@@ -608,3 +610,130 @@ def test_bench_twin_loop_short_run() -> None:
     assert result["p99_ms"] < 5.0  # the 1 ms target is for quiet machines (see bench.py)
     assert result["telemetry_hz"] == pytest.approx(200, rel=0.1)
     assert result["heartbeat_age_max_s"] < 0.06
+
+
+# --------------------------------------------------------------------------- hot paths
+def test_scalar_law_matches_biomech() -> None:
+    from biomech.exo import ExoLaw
+    from devices.exo.twin import _kneeling_body, scalar_law
+
+    rng = np.random.default_rng(4)
+    states = rng.uniform(-2.5, 2.5, size=(300, 3)) * [1.0, 8.0, 1.0]
+    states[:3] = [[math.nan, 0.0, 0.0], [math.inf, 0.0, 0.0], [-math.inf, 1.0, 0.2]]
+    body = _kneeling_body(None)
+    for limit in (35.0, 12.5, 0.0):
+        laws = [ExoLaw(mode="off", limit=limit), ExoLaw(mode="transparent", limit=limit),
+                ExoLaw(mode="stiffness", knee_index=0, hip_index=1, k_r=80.0, legs=1,
+                       limit=limit),
+                ExoLaw(mode="pd_gravity", knee_index=0, hip_index=1, k_p=40.0, k_d=2.0,
+                       gamma=0.6, body=body, legs=1, limit=limit)]
+        for law in laws:
+            fast = scalar_law(law)
+            for knee, velocity, hip in states.tolist():
+                q, qd = np.array([knee, hip]), np.array([velocity, 0.0])
+                with np.errstate(invalid="ignore"):  # sin(inf)
+                    expected = float(law.per_leg_torque(q, qd))
+                assert fast(knee, velocity, hip) == pytest.approx(expected, abs=1e-12), law.mode
+
+
+def test_wire_message_deep_copy_is_a_plain_deep_copy() -> None:
+    import copy
+
+    from devices.exo.wire import WireMessage
+
+    msg = WireMessage(timestamp=12.5, arbitration_id=0x200, data=bytes(range(8)),
+                      is_extended_id=False, channel="vcan0")
+    clone = copy.deepcopy(msg)
+    assert type(clone) is can.Message and clone.equals(msg)
+    assert clone.data == msg.data and clone.data is not msg.data
+
+
+def _scaled_pair(speed: float) -> tuple[ExoControllerTwin, ExoDriver, list[Sample], object]:
+    from devices.core import ScaledClock
+
+    clock = ScaledClock(speed)
+    channel = _channel()
+    twin = ExoControllerTwin("exo", channel=channel, clock=clock)
+    twin.start()
+    driver = ExoDriver("exo", interface="virtual", channel=channel, clock=clock)
+    samples: list[Sample] = []
+    driver.connect()
+    driver.configure()
+    driver.start(samples.append)
+    twin.set_joint(angle_rad=0.3, hold=True)
+    driver.enable()
+    driver.set_gains(k_r=50.0)
+    driver.set_mode(Mode.STIFFNESS)
+    return twin, driver, samples, clock
+
+
+def test_scaled_clock_batches_ticks_without_changing_what_is_sent() -> None:
+    """At speed 3 the loop computes several ticks per wake: every telemetry frame still goes
+    out, stamped with its own tick's time; the watchdog sees no silence, not even across a
+    clock skip."""
+    twin, driver, samples, clock = _scaled_pair(3.0)
+    try:
+        t0 = clock.now_ns()  # type: ignore[attr-defined]
+        time.sleep(0.45)
+        clock.skip(10_000_000_000)  # type: ignore[attr-defined]
+        time.sleep(0.2)
+        t1 = clock.now_ns()  # type: ignore[attr-defined]
+        assert twin.fault == FaultCode.NONE and twin.state == ControllerState.ENABLED
+        assert not driver.controller_silent
+        assert abs(twin.leg_state(Leg.LEFT).torque_measured_nm + 15.0) < 0.01
+    finally:
+        driver.close()
+        twin.stop()
+    tel = [s for s in samples if s.stream == "telemetry_left" and t0 <= s.log_time_ns <= t1]
+    assert driver.stream_stats["telemetry_left"].gaps == 0 and twin.telemetry_skipped == 0
+    before_skip = [s for s in tel if s.publish_time_ns < t0 + 1.25e9]
+    assert len(before_skip) == pytest.approx(200 * 1.25, rel=0.1)
+    # stamped with their ticks' times (2 ms ticks, 5 ms telemetry period: 4 and 6 ms apart)
+    spacing = np.diff([s.publish_time_ns for s in before_skip]) / 1e6
+    assert np.percentile(np.abs(spacing - 2.0 * np.round(spacing / 2.0)), 95) < 0.3
+    assert spacing.mean() == pytest.approx(5.0, abs=0.1)
+    bursts = np.count_nonzero(np.diff([s.log_time_ns for s in before_skip]) > 3e6)
+    assert bursts < len(before_skip) / 2  # received in batches
+    ages = [s.data["heartbeat_age_s"] for s in samples if s.stream == "status"
+            and s.log_time_ns >= t0]
+    assert ages and max(ages) < 0.06
+    host_faults = [s for s in samples if s.stream == "faults"]
+    assert host_faults == []
+
+
+def _hold_the_gil(seconds: float) -> None:
+    """Stall the whole process: a C loop that never releases the GIL."""
+    n = 200_000
+    begin = time.perf_counter()
+    sum(range(n))
+    per_item = (time.perf_counter() - begin) / n
+    sum(range(int(seconds / per_item)))
+
+
+def test_simulator_stall_is_no_heartbeat_loss_but_a_dead_host_is() -> None:
+    """At speed 8 a 40 ms stall of the whole process is 320 ms of clock time without a
+    heartbeat: not a loss (the twin and the host were stalled together). A host that stops
+    sending while the twin runs trips the watchdog after 60 ms of clock time."""
+    twin, driver, _, _ = _scaled_pair(8.0)
+    try:
+        time.sleep(0.1)
+        _hold_the_gil(0.04)
+        time.sleep(0.1)
+        assert twin.stalls >= 1 and twin.fault == FaultCode.NONE
+        assert twin.state == ControllerState.ENABLED and not driver.controller_silent
+        driver.pause_heartbeat()
+        wait_for(lambda: twin.fault == FaultCode.HEARTBEAT_LOST, timeout=0.5)
+        zero_after_s = (twin.zero_torque_ns - driver.last_heartbeat_ns) / 1e9  # type: ignore[operator]
+        assert 0.06 <= zero_after_s < 0.1
+        assert twin.leg_state(Leg.LEFT).torque_measured_nm == 0.0
+    finally:
+        driver.close()
+        twin.stop()
+
+
+def test_bench_pair_smoke() -> None:
+    from devices.bench_pairs import bench_pair
+
+    result = bench_pair("exo", 2.0, 1.0, warmup_s=0.2)
+    assert result["drops"] == 0 and result["faults"] == []
+    assert result["samples"] == pytest.approx(result["expected"], abs=40)  # batch edges

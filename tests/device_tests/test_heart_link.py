@@ -12,7 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from devices.bench_pairs import bench_pair
 from devices.core import FaultPlan, MissingDependencyError, Sample
+from devices.core import ScaledClock as CoreScaledClock
 from devices.heart import factory
 from devices.heart.beats import detect_beats
 from devices.heart.driver import HeartRateDriver
@@ -242,3 +244,28 @@ def test_factory_builds_and_defers_missing_dependency(monkeypatch: pytest.Monkey
     lazy = factory.driver_from_config("heart", {"url": "/dev/ttyACM0"})
     with pytest.raises(MissingDependencyError):
         lazy.connect()
+
+
+def test_clock_skip_keeps_the_index_and_the_time_mapping() -> None:
+    """An idle jump of the shared clock: no burst, no lost index, publish times follow."""
+    clock = CoreScaledClock(8.0)
+    with link("pty", clock=clock) as (twin, _, got):
+        assert wait_for(lambda: len(stream(got, "ppg")) > 500, timeout=3.0)
+        clock.skip(30_000_000_000)
+        skipped_at = clock.now_ns()
+        made = twin._n
+        assert wait_for(lambda: len([s for s in stream(got, "ppg")
+                                     if s.log_time_ns > skipped_at + 1e9]) > 200, timeout=3.0)
+        made = twin._n - made
+    ppg = stream(got, "ppg")
+    assert np.all(np.diff([s.counter for s in ppg]) == 1)
+    assert made < 1000  # about 1.4 s of samples, no burst for the 30 s skipped
+    after = [s for s in ppg if s.log_time_ns > skipped_at + 0.5e9]
+    assert after and all(abs(s.publish_time_ns - s.log_time_ns) < 0.2e9 for s in after)
+
+
+def test_bench_pair_smoke() -> None:
+    result = bench_pair("heart", 8.0, 2.0, warmup_s=0.4)
+    assert result["drops"] == 0 and result["faults"] == []
+    assert result["samples"] == pytest.approx(result["expected"], abs=20)
+    assert result["cpu_s_per_sim_s"] > 0

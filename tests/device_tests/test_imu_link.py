@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from devices.core import DeviceError, FaultPlan, MissingDependencyError, Sample
+from devices.bench_pairs import bench_pair
+from devices.core import DeviceError, FaultPlan, MissingDependencyError, Sample, ScaledClock
 from devices.imu import factory
 from devices.imu.driver import (
     ImuDriver,
@@ -299,3 +300,47 @@ def test_factory_builds_and_defers_missing_dependency(monkeypatch: pytest.Monkey
     lazy = factory.driver_from_config("imu", {"url": "/dev/ttyUSB0"})  # builds fine
     with pytest.raises(MissingDependencyError, match="pyserial"):
         lazy.connect()
+
+
+# --- output in blocks, clock skips, benchmark --------------------------------------------
+
+
+def test_frames_of_a_write_block_keep_their_own_time_and_kinematics() -> None:
+    with link(acc_noise_mps2=0.0, gyr_noise_rads=0.0, write_block_s=0.05) as (_, drv, got):
+        window = collect(got, 0.4)
+    assert drv.stats.gaps == 0 and drv.stats.bad_frames == 0
+    # five frames per write: they arrive together (one read) ...
+    assert len({s.log_time_ns for s in window}) <= len(window) / 3
+    # ... each with its own device time (evenly mapped) and its own sway sample
+    publish = np.diff([s.publish_time_ns for s in window]) / 1e9
+    assert np.median(publish) == pytest.approx(0.01, abs=1e-6)
+    quat_x = [s.data["quat_x"] for s in window]
+    assert all(a != b for a, b in itertools.pairwise(quat_x))
+
+
+def test_clock_skip_leaves_no_counter_gap() -> None:
+    clock = ScaledClock(4.0)
+    twin = ImuTwin(clock=clock)
+    twin.start()
+    got: list[Sample] = []
+    drv = ImuDriver("imu", twin.address, clock=clock, **FAST)
+    try:
+        drv.connect()
+        drv.configure()
+        drv.start(got.append)
+        assert wait_for(lambda: len(got) >= 40)
+        clock.skip(30_000_000_000)
+        skipped_at = clock.now_ns()
+        assert wait_for(lambda: len([s for s in got if s.log_time_ns > skipped_at + 1e9]) > 20)
+    finally:
+        drv.close()
+        twin.stop()
+    assert drv.stats.gaps == 0 and drv.stats.missed == 0
+    after = [s for s in got if s.log_time_ns > skipped_at + 0.5e9]
+    assert after and all(abs(s.publish_time_ns - s.log_time_ns) < 0.2e9 for s in after)
+
+
+def test_bench_pair_smoke() -> None:
+    result = bench_pair("imu", 8.0, 4.0, warmup_s=0.4)
+    assert result["drops"] == 0 and result["faults"] == []
+    assert result["samples"] == pytest.approx(result["expected"], abs=8)

@@ -11,7 +11,7 @@ from collections.abc import Callable
 import pytest
 import serial
 
-from devices.core import DEFAULT_CLOCK, DeviceError, FaultPlan, MissingDependencyError
+from devices.core import DEFAULT_CLOCK, DeviceError, FaultPlan, MissingDependencyError, ScaledClock
 from devices.serial_util import (
     DeviceTimeMapper,
     FaultInjector,
@@ -19,6 +19,7 @@ from devices.serial_util import (
     PortUnavailableError,
     PtyPair,
     SerialReader,
+    SerialTwin,
     TcpSerialServer,
     baud_is_ignored,
     fault_plan,
@@ -250,3 +251,94 @@ def test_option_helpers() -> None:
         take_options("imu", {"rate": 1, "rate_hz": 2}, ("rate_hz",), {"rate": "rate_hz"})
     assert fault_plan({"dropout_prob": 0.1}) == FaultPlan(dropout_prob=0.1)
     assert fault_plan(None) is None
+
+
+# --- twin output in blocks of clock time ----------------------------------------------
+
+
+class _Ticker(SerialTwin):
+    """Streams a 4-byte counter every millisecond of clock time."""
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__("ticker", **kwargs)  # type: ignore[arg-type]
+        self.n = 0
+        self.t0 = 0
+
+    def _power_cycle(self, now_ns: int) -> None:
+        self.t0, self.n = now_ns, 0
+
+    def _on_receive(self, data: bytes, now_ns: int) -> None:
+        pass
+
+    def _next_due_ns(self) -> int:
+        return self.t0 + (self.n + 1) * 1_000_000
+
+    def _stream_due(self, now_ns: int) -> list[tuple[int, bytes]]:
+        items = []
+        while self._next_due_ns() <= now_ns:
+            self.n += 1
+            items.append((self.t0 + self.n * 1_000_000, self.n.to_bytes(4, "little")))
+        return items
+
+    def _on_clock_skip(self, now_ns: int) -> None:
+        self.t0 = now_ns - self.n * 1_000_000
+
+
+def _run_ticker(clock: object, seconds: float, **kwargs: object) -> tuple[_Ticker, int, list[int]]:
+    twin = _Ticker(clock=clock, **kwargs)
+    twin.start()
+    writes = 0
+    assert twin.pipe is not None
+    write = twin.pipe.write
+
+    def counting(data: bytes) -> int:
+        nonlocal writes
+        writes += 1
+        return write(data)
+
+    twin.pipe.write = counting  # type: ignore[method-assign]
+    port = open_serial(twin.address, device="ticker")
+    data = b""
+    try:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            data += read_some(port, 0.05)
+        data += read_some(port, 0.05)
+    finally:
+        port.close()
+        twin.stop()
+    values = [int.from_bytes(data[i:i + 4], "little") for i in range(0, len(data) - 3, 4)]
+    return twin, writes, values
+
+
+@pytest.mark.parametrize(("speed", "block_s", "per_sim_s"), [(1.0, 0.016, 62.5),
+                                                              (8.0, 0.016, 31.25),
+                                                              (1.0, 0.0, 1000.0)])
+def test_serial_twin_writes_blocks_of_clock_time(speed: float, block_s: float,
+                                                 per_sim_s: float) -> None:
+    clock = ScaledClock(speed)
+    t0 = clock.now_ns()
+    twin, writes, values = _run_ticker(clock, 0.2, write_block_s=block_s)
+    sim_s = (clock.now_ns() - t0) / 1e9
+    # every item, in order, each with its own schedule (the counter)
+    assert values and values == list(range(values[0], values[0] + len(values)))
+    assert len(values) == pytest.approx(1000 * sim_s, rel=0.15)
+    # one write per block: write_block_s of clock time, at least min_wake_s (4 ms) of real time
+    assert writes <= per_sim_s * sim_s * 1.2 + 3
+    assert writes >= min(per_sim_s * sim_s, len(values)) * 0.5
+    assert twin.bytes_dropped == 0
+
+
+def test_serial_twin_pauses_over_a_clock_skip() -> None:
+    clock = ScaledClock(4.0)
+    twin = _Ticker(clock=clock)
+    twin.start()
+    try:
+        time.sleep(0.1)
+        before = twin.n
+        clock.skip(20_000_000_000)
+        time.sleep(0.1)
+        made = twin.n - before
+    finally:
+        twin.stop()
+    assert made < 1200  # ~0.4 s of clock time, not the 20 s skipped
