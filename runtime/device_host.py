@@ -61,8 +61,6 @@ def serve(config_path: Path | None, *, twin: bool, port: int, clock_spec: dict |
             speed = float(getattr(clock, "speed", 1.0))
             if device.family == "exo" and speed > 1.0 and hasattr(driver, "silence_timeout_s"):
                 driver.silence_timeout_s *= speed  # real-time budget in fast dry runs (D20)
-                if hasattr(driver, "ack_timeout_s"):
-                    driver.ack_timeout_s *= speed
             service = (ExoService if device.family == "exo" else DeviceService)(name, driver, bus)
             service.start()
             services.append(service)

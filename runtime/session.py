@@ -294,8 +294,6 @@ def run_session(options: RunOptions) -> SessionResult:
             speed = float(getattr(clock, "speed", 1.0))
             if device.family == "exo" and speed > 1.0 and hasattr(driver, "silence_timeout_s"):
                 driver.silence_timeout_s *= speed  # real-time budget in fast dry runs (D20)
-                if hasattr(driver, "ack_timeout_s"):
-                    driver.ack_timeout_s *= speed
             service_cls = ExoService if device.family == "exo" else DeviceService
             service = service_cls(name, driver, bus)
             service.start()

@@ -52,10 +52,10 @@ torque monitor after the limit is lowered and every sample stamp. A clock
 host's own bookkeeping are real time (``time.monotonic``): the acknowledgement and connect
 timeouts (``ack_timeout_s``, ``connect_timeout_s``), the heartbeat thread's sleeps (in real
 seconds, the clock period divided by ``speed``) and the retry of a failed bus rebuild
-(0.5 s). On a scaled clock a heartbeat wake later than ``stall_s`` (4 ms of real time) is a
-stall of the process (the simulator): it is recorded in the clock's
-:class:`~devices.exo.stalls.StallLog` (:attr:`ExoDriver.stalls`), and stalled clock time
-(recorded by this driver or by a controller twin on the same clock) is not counted as
+(0.5 s). On a scaled clock a heartbeat that goes out later than ``stall_s`` (4 ms of real
+time) after its deadline marks a stall of the process (the simulator): it is recorded in the
+clock's :class:`~devices.exo.stalls.StallLog` (:attr:`ExoDriver.stalls`), and stalled clock
+time (recorded by this driver or by a controller twin on the same clock) is not counted as
 controller silence; the twin's watchdog leaves it out of the heartbeat age likewise.
 """
 
@@ -276,8 +276,9 @@ class ExoDriver(Driver):
         self._speed = float(getattr(self.clock, "speed", 1.0)) or 1.0
         self._epoch = getattr(self.clock, "epoch", 0)
         self.stall_s = DEFAULT_STALL_S
-        """On a scaled clock, a heartbeat wake later than this (real time, s) is a stall of
-        the simulator: its clock time is not controller silence (see the module docstring)."""
+        """On a scaled clock, a heartbeat sent later than this after its deadline (real time,
+        s) marks a stall of the simulator: that clock time is not controller silence (see
+        the module docstring)."""
         self.stalls = 0
         self._stall_log = stall_log(self.clock)
 

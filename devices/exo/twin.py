@@ -708,6 +708,8 @@ class ExoControllerTwin(Twin):
         period = int(round(1e9 / cfg.loop_hz))
         speed = float(getattr(self.clock, "speed", 1.0))
         t0 = self.clock.now_ns()
+        # (the config may have been changed between construction and start)
+        self._suspicious_age_ns = int(cfg.watchdog_timeout_s * 1e9) // 2
         with self._lock:
             self._start_ns = self._last_tick_ns = self._subject_t_ns = t0
             self._next_telemetry_ns = self._next_status_ns = self._next_fault_ns = t0
