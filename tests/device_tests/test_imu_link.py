@@ -133,7 +133,10 @@ def test_stream_end_to_end(transport: str, generation: str, rate: int) -> None:
     log_times = np.array([s.log_time_ns for s in window])
     assert np.all(np.diff(log_times) >= 0) and abs(log_times[-1] - time.time_ns()) < 5e9
     publish = np.diff([s.publish_time_ns for s in window]) / 1e9
-    assert publish == pytest.approx(1 / rate, abs=2e-3)  # device clock mapped to host
+    # device clock mapped to host: evenly spaced; the offset estimate may step now and then
+    # when a block arrives with less delay than any before (a loaded machine), so allow a few
+    assert np.median(publish) == pytest.approx(1 / rate, abs=2e-4)
+    assert np.mean(np.abs(publish - 1 / rate) <= 2e-3) >= 0.95
     assert drv.stats.bad_frames == 0 and drv.stats.gaps == 0
     # SI units: m/s^2 (not g), gravity on the vertical axis at rest; rad/s
     acc = np.array([[s.data[f"acc_{a}_mps2"] for a in "xyz"] for s in window])
