@@ -193,15 +193,8 @@ class SessionRecorder:
         except ValueError:
             payload = json.dumps(_finite(message), separators=(",", ":"),
                                  default=_json_default).encode()
-        record = _Message(topic, payload, int(log_time_ns),
-                          int(publish_time_ns if publish_time_ns is not None else log_time_ns))
-        try:
-            self._queue.put_nowait(record)
-        except queue.Full:
-            with self._lock:
-                self.stats.topics[topic].dropped += 1
-            return False
-        return True
+        return self.write_raw(topic, payload, log_time_ns=log_time_ns,
+                              publish_time_ns=publish_time_ns)
 
     def write_raw(self, topic: str, payload: bytes, *, log_time_ns: int,
                   publish_time_ns: int | None = None) -> bool:
