@@ -14,7 +14,10 @@ from runtime.commands import ExolabGroup
 from runtime.commands.analysis import ANALYSIS_GROUPS
 from runtime.commands.devices import DEVICE_GROUPS
 from runtime.commands.protocol import PROTOCOL_GROUPS
+from runtime.commands.replay import REPLAY_GROUPS
 from runtime.commands.run import RUN_GROUPS
+from runtime.commands.score import SCORE_GROUPS
+from runtime.commands.weld import WELD_COMMANDS
 
 
 def _version() -> str:
@@ -30,7 +33,8 @@ def cli() -> None:
     """exolab: experiment runtime and replayer for exoskeleton-assisted balance studies."""
 
 
-for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS, *DEVICE_GROUPS, *RUN_GROUPS):
+for _group in (*ANALYSIS_GROUPS, *PROTOCOL_GROUPS, *DEVICE_GROUPS, *RUN_GROUPS,
+               *SCORE_GROUPS, *REPLAY_GROUPS, *WELD_COMMANDS):
     cli.add_command(_group)
 
 

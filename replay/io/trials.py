@@ -244,9 +244,10 @@ def read_session(path: Path | str, *, topics: set[str] | frozenset[str] | None =
         seed = int(seed_text) if seed_text not in (None, "") else None
     except (TypeError, ValueError):
         seed = None
-    all_times = [t.log_ns[0] for t in raw.topics.values() if t.log_ns]
-    start_ns = min([markers[0][0], *all_times]) if markers else min(all_times)
-    end_ns = max([t.log_ns[-1] for t in raw.topics.values() if t.log_ns])
+    # the recorder's health channel runs on its own clock: session times come from the data
+    data_topics = [t for name, t in raw.topics.items() if t.log_ns and name != HEALTH_TOPIC]
+    start_ns = min([markers[0][0], *(t.log_ns[0] for t in data_topics)])
+    end_ns = max(t.log_ns[-1] for t in data_topics)
     health_raw = raw.topics.get(HEALTH_TOPIC)
     health = [h for h in _decode_all(health_raw.payloads)[0] if isinstance(h, dict)] \
         if health_raw else []

@@ -50,7 +50,7 @@ def protocol() -> None:
 
 @click.group()
 def study() -> None:
-    """Study planning: counterbalanced TOI orders across subjects."""
+    """Studies: counterbalanced TOI orders (plan) and scoring many sessions (score)."""
 
 
 PROTOCOL_GROUPS: tuple[click.Group, ...] = (protocol, study)

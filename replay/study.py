@@ -1,0 +1,202 @@
+"""Score a whole study: every session in parallel, then the paper's tables and Table 6 fits.
+
+:func:`score_study` scores each session file with :func:`replay.score.score_session` into
+``out_dir/sessions/<file stem>/`` on a process pool (``workers`` processes, default the CPU
+count) or, with ``scheduler`` (a ``tcp://host:port`` address, or ``"local"`` for an in-process
+test cluster), on a Dask distributed cluster. The per-trial rows of all sessions feed
+:mod:`replay.study_tables` (Tables 3-5 layouts with one-way and repeated-measures ANOVA) and
+the TOI-mean IP curves feed :mod:`replay.study_fit` (Table 6).
+
+A session that fails to read is reported in ``failures`` (file and reason) and left out of the
+tables; it does not stop the others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from replay.io.trials import SessionReadError
+from replay.score import score_session, write_trials_csv
+
+
+@dataclass
+class SessionOutcome:
+    """One session's result as it comes back from a worker (plain data, picklable)."""
+
+    path: str
+    out_dir: str
+    ok: bool
+    error: str | None = None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    curves: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _score_one(path: str, out_dir: str, figures: bool) -> SessionOutcome:
+    """Worker: score one session; never raises (errors come back as data)."""
+    t0 = time.perf_counter()
+    try:
+        res = score_session(path, out_dir, figures=figures, report=figures)
+    except (SessionReadError, OSError, ValueError) as exc:
+        return SessionOutcome(path, out_dir, False, str(exc),
+                              seconds=time.perf_counter() - t0)
+    curves = []
+    for t in res.metrics["trials"]:
+        ip = t.get("ip")
+        if t["status"] == "completed" and ip:
+            curves.append({"subject": res.metrics["session"]["subject"],
+                           "gait": res.metrics["session"]["gait"], "toi": t["toi"],
+                           "case": t["case"], "frequencies_hz": ip["frequencies_hz"],
+                           "ip_ratio": ip["ip_ratio"]})
+    return SessionOutcome(path, out_dir, True, None, res.rows, curves,
+                          time.perf_counter() - t0)
+
+
+def _session_dirs(paths: Sequence[Path], out: Path) -> list[Path]:
+    """``out/sessions/<stem>``, made unique when two files share a stem."""
+    seen: dict[str, int] = {}
+    dirs = []
+    for p in paths:
+        stem = p.stem
+        seen[stem] = seen.get(stem, 0) + 1
+        dirs.append(out / "sessions" / (stem if seen[stem] == 1 else f"{stem}_{seen[stem]}"))
+    return dirs
+
+
+def run_sessions(paths: Sequence[Path], out: Path, *, workers: int | None = None,
+                 scheduler: str | None = None, figures: bool = True,
+                 progress: Callable[[SessionOutcome], None] | None = None
+                 ) -> list[SessionOutcome]:
+    """Score ``paths`` in parallel; outcomes in the order of ``paths``."""
+    dirs = _session_dirs(paths, out)
+    jobs = [(str(p), str(d), figures) for p, d in zip(paths, dirs, strict=True)]
+    if scheduler:
+        return _run_dask(jobs, scheduler, progress)
+    n = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    if n == 1:
+        results = []
+        for job in jobs:
+            results.append(_score_one(*job))
+            if progress:
+                progress(results[-1])
+        return results
+    with ProcessPoolExecutor(max_workers=n) as pool:
+        futures = [pool.submit(_score_one, *job) for job in jobs]
+        results = []
+        for f in futures:
+            results.append(f.result())
+            if progress:
+                progress(results[-1])
+    return results
+
+
+def _run_dask(jobs: list[tuple[str, str, bool]], scheduler: str,
+              progress: Callable[[SessionOutcome], None] | None) -> list[SessionOutcome]:
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise RuntimeError("--scheduler needs Dask distributed: pip install 'exolab[cluster]'"
+                           ) from exc
+    cluster = None
+    if scheduler == "local":
+        cluster = LocalCluster(n_workers=min(2, len(jobs)) or 1, threads_per_worker=1,
+                               processes=True, dashboard_address=None)
+        client = Client(cluster)
+    else:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except OSError as exc:
+            raise RuntimeError(f"cannot reach the Dask scheduler at {scheduler}: {exc}"
+                               ) from None
+    try:
+        futures = [client.submit(_score_one, *job, pure=False) for job in jobs]
+        results = client.gather(futures)
+        if progress:
+            for r in results:
+                progress(r)
+        return list(results)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+@dataclass
+class StudyScore:
+    """What :func:`score_study` produced."""
+
+    out_dir: Path
+    outcomes: list[SessionOutcome]
+    tables: dict[str, Any]
+    fits: list[dict[str, Any]]
+    report_path: Path | None
+    seconds: float
+
+    @property
+    def failures(self) -> list[SessionOutcome]:
+        return [o for o in self.outcomes if not o.ok]
+
+
+def score_study(paths: Sequence[Path | str], out_dir: Path | str, *,
+                workers: int | None = None, scheduler: str | None = None,
+                session_figures: bool = False, fit: bool = True, report: bool = True,
+                progress: Callable[[SessionOutcome], None] | None = None) -> StudyScore:
+    """Score every session, then write the study tables, fits and report into ``out_dir``."""
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = [Path(p) for p in paths]
+    outcomes = run_sessions(files, out, workers=workers, scheduler=scheduler,
+                            figures=session_figures, progress=progress)
+    rows = [r for o in outcomes if o.ok for r in o.rows]
+    curves = [c for o in outcomes if o.ok for c in o.curves]
+    write_trials_csv(rows, out / "trials.csv")
+    tables = _tables(rows, out)
+    fits = _fits(curves, out) if fit else []
+    summary = {
+        "schema": "exolab.study/1",
+        "sessions": [{"file": o.path, "ok": o.ok, "error": o.error, "out_dir": o.out_dir,
+                      "seconds": round(o.seconds, 3)} for o in outcomes],
+        "tables": tables, "fits": fits,
+    }
+    (out / "study.json").write_text(json.dumps(summary, indent=1, default=_plain) + "\n",
+                                    encoding="utf-8")
+    report_path = None
+    if report:
+        report_path = _report(summary, out)
+    return StudyScore(out, outcomes, tables, fits, report_path, time.perf_counter() - t0)
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "item"):
+        return value.item()
+    if hasattr(value, "__dict__"):
+        return vars(value)
+    return str(value)
+
+
+def _tables(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
+    from replay import study_tables
+
+    return study_tables.build_and_write(rows, out / "tables")
+
+
+def _fits(curves: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:
+    from replay import study_fit
+
+    return study_fit.fit_and_write(curves, out / "tables")
+
+
+def _report(summary: dict[str, Any], out: Path) -> Path:
+    from replay.report import write_study_report
+    from replay.session_figures import study_figures
+
+    figures = study_figures(summary, out)
+    return write_study_report(summary, out, {k: out / v for k, v in figures.items()})
