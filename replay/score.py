@@ -126,7 +126,7 @@ def score_session(path: Path | str, out_dir: Path | str, *, figures: bool = True
         doc["figures"] = figure_paths
     schemas.validate(METRICS_SCHEMA, doc)
     metrics_path = out / "metrics.json"
-    metrics_path.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    metrics_path.write_text(json.dumps(doc, allow_nan=False) + "\n", encoding="utf-8")
     write_trials_csv(rows, out / "trials.csv")
     report_path = None
     if report:

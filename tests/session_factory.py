@@ -43,6 +43,8 @@ class SyntheticSpec:
     weld_fraction: float = 0.5
     seed: int = 3
     interrupt_last: bool = False
+    #: also write the raw 1 kHz plate and 500 Hz PPG streams (file size of a real session)
+    raw_streams: bool = False
     extra_markers: list[dict] = field(default_factory=list)
 
 
@@ -111,6 +113,21 @@ def write_session(path: Path, spec: SyntheticSpec | None = None) -> Path:
                         "leg": leg, "torque_measured_nm": tau, "torque_commanded_nm": tau,
                         "knee_angle_rad": 0.0, "counter": 2 * k + h},
                         tk + h * 5_000_000 + 1_000_000)
+        if spec.raw_streams:
+            for k in range(n * 10):
+                tk = start + k * 1_000_000
+                j = k // 10
+                _put(rec, "/forceplate/wrench", {
+                    "frame_counter": k, "device_time_ns": tk, "aux": 0, "sync": 0,
+                    "fx_plate_n": float(q[j] * fz[j]), "fy_plate_n": 0.0,
+                    "fz_plate_n": float(fz[j]), "mx_plate_nm": 0.0, "my_plate_nm": 0.0,
+                    "mz_plate_nm": 0.0, "grf_x_n": float(-q[j] * fz[j]), "grf_y_n": 0.0,
+                    "grf_z_n": float(fz[j]), "cop_x_m": float(x[j]), "cop_y_m": float(y[j]),
+                    "loaded": True, "counter": k}, tk)
+                if k % 2 == 0:
+                    _put(rec, "/heart/ppg", {"signal_counts": 512 + k % 97,
+                                             "sample_index": k // 2, "counter": k // 2},
+                         tk + 200_000)
         beat = start + 100_000_000
         while beat < start + n * 10_000_000:
             _put(rec, "/heart/beat", {"beat_time_ns": beat, "ibi_s": spec.ibi_s,

@@ -24,6 +24,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import zstandard
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -34,6 +35,7 @@ OP_SCHEMA = 0x03
 OP_CHANNEL = 0x04
 OP_MESSAGE = 0x05
 OP_CHUNK = 0x06
+OP_MESSAGE_INDEX = 0x07
 OP_ATTACHMENT = 0x09
 OP_METADATA = 0x0C
 OP_DATA_END = 0x0F
@@ -44,6 +46,8 @@ _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _CHUNK_HEAD = struct.Struct("<QQQI")
+#: messages of one channel in one chunk from which numpy gathers beat a Python loop
+VECTOR_MIN = 64
 
 
 class McapFormatError(ValueError):
@@ -107,6 +111,10 @@ class _Scanner:
         self.keep: dict[int, RawTopic | None] = {}
         self.counts: dict[int, int] = {}
         self._dctx = zstandard.ZstdDecompressor()
+        #: the last chunk's records and the message-index bodies that followed it
+        self._pending: tuple[bytes, list[bytes]] | None = None
+        #: every channel is known up front (from the summary of a complete file)
+        self.channels_known = False
 
     # -------------------------------------------------------------- records
     def channel(self, body: bytes) -> None:
@@ -157,8 +165,15 @@ class _Scanner:
                 pos = body_end
                 continue
             body_start = pos + 9
+            if op == OP_MESSAGE_INDEX and top:
+                if self._pending is not None:
+                    self._pending[1].append(buf[body_start:body_end])
+                pos = body_end
+                continue
+            if top and not self.finish_chunk():
+                return False
             if op == OP_CHUNK:
-                if not self.chunk(buf[body_start:body_end], pos):
+                if not self.chunk(buf[body_start:body_end], pos, top):
                     return False
             elif op == OP_CHANNEL:
                 self.channel(buf[body_start:body_end])
@@ -183,9 +198,9 @@ class _Scanner:
             elif op in (OP_DATA_END, OP_FOOTER) and top:
                 return False
             pos = body_end
-        return True
+        return not top or self.finish_chunk()
 
-    def chunk(self, body: bytes, at: int) -> bool:
+    def chunk(self, body: bytes, at: int, top: bool) -> bool:
         try:
             _t0, _t1, size, crc = _CHUNK_HEAD.unpack_from(body, 0)
             compression, p = _string(body, 28)
@@ -206,13 +221,123 @@ class _Scanner:
             return self._damaged(f"chunk at byte {at}: {exc}", True)
         if len(plain) != size or (crc and zlib.crc32(plain) != crc):
             return self._damaged(f"chunk at byte {at}: CRC or size mismatch", True)
-        view = plain
-        return self.records(view, 0, len(view), top=False)
+        if not top:
+            return self.records(plain, 0, len(plain), top=False)
+        self._pending = (plain, [])
+        return True
+
+    def finish_chunk(self) -> bool:
+        """Take the pending chunk's messages, through its message indexes when they allow.
+
+        A chunk followed by message-index records (opcode 0x07: ``channel_id:u16`` then
+        ``u32`` byte length of ``(log_time:u64, offset:u64)`` entries) whose channels are all
+        known needs no walk: the wanted channels' records are read at their offsets and the
+        others only counted. Otherwise (a cut-off tail, a chunk that declares a new channel)
+        every record of the chunk is walked.
+        """
+        if self._pending is None:
+            return True
+        plain, indexes = self._pending
+        self._pending = None
+        parsed = []
+        for body in indexes:
+            (cid,) = _U16.unpack_from(body, 0)
+            (n,) = _U32.unpack_from(body, 2)
+            if cid not in self.keep or 6 + n > len(body):
+                return self.records(plain, 0, len(plain), top=False)
+            parsed.append((cid, body, n // 16))
+        if not parsed or not self.channels_known:
+            return self.records(plain, 0, len(plain), top=False)
+        for cid, body, count in parsed:
+            self.counts[cid] += count
+            target = self.keep[cid]
+            if target is None or count == 0:
+                continue
+            if count < VECTOR_MIN:
+                ok = self._take_loop(plain, body, count, target)
+            else:
+                ok = self._take_vector(plain, body, count, target)
+            if not ok:
+                return self._damaged("message index points outside its chunk's messages", True)
+        return True
+
+    @staticmethod
+    def _take_loop(plain: bytes, index: bytes, count: int, target: RawTopic) -> bool:
+        offsets = sorted(struct.unpack_from(f"<{2 * count}Q", index, 6)[1::2])
+        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+        size = len(plain)
+        for o in offsets:
+            if o + 31 > size:
+                return False
+            op, length = unpack_rec(plain, o)
+            if op != OP_MESSAGE or o + 9 + length > size:
+                return False
+            _cid, _seq, log_t, pub_t = unpack_msg(plain, o + 9)
+            target.log_ns.append(log_t)
+            target.publish_ns.append(pub_t)
+            target.payloads.append(plain[o + 31:o + 9 + length])
+        return True
+
+    @staticmethod
+    def _take_vector(plain: bytes, index: bytes, count: int, target: RawTopic) -> bool:
+        entries = np.frombuffer(index, dtype="<u8", count=2 * count, offset=6)
+        offsets = np.sort(entries[1::2].astype(np.int64))
+        raw = np.frombuffer(plain, dtype=np.uint8)
+        if offsets[-1] + 31 > len(plain) or np.any(raw[offsets] != OP_MESSAGE):
+            return False
+        ends = offsets + 9 + _gather_u64(raw, offsets + 1).astype(np.int64)
+        if ends.max() > len(plain):
+            return False
+        target.log_ns.extend(_gather_u64(raw, offsets + 15).tolist())
+        target.publish_ns.extend(_gather_u64(raw, offsets + 23).tolist())
+        target.payloads.extend([plain[a:b] for a, b in zip((offsets + 31).tolist(),
+                                                            ends.tolist(), strict=True)])
+        return True
 
     def _damaged(self, reason: str, top: bool) -> bool:
         self.out.complete = False
         self.out.error = reason
         return False
+
+
+_FOOTER = struct.Struct("<BQQQI")
+
+
+def _gather_u64(raw: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Little-endian u64 values starting at byte offsets ``at`` of ``raw``."""
+    return raw[at[:, None] + np.arange(8)].copy().view("<u8").ravel()
+
+
+def _read_summary_channels(scanner: _Scanner, buf: bytes) -> None:
+    """Register the schemas and channels of a complete file's summary section, if any.
+
+    Footer: ``opcode 0x02, length 20, summary_start:u64, summary_offset_start:u64,
+    summary_crc:u32`` followed by the closing magic. A truncated file has none; then channels
+    are learnt while walking and every chunk is walked.
+    """
+    end = len(buf) - len(MAGIC) - _FOOTER.size
+    if end < len(MAGIC) or not buf.endswith(MAGIC):
+        return
+    try:
+        op, length, summary_start, _offsets, _crc = _FOOTER.unpack_from(buf, end)
+    except struct.error:
+        return
+    if op != OP_FOOTER or length != 20 or not len(MAGIC) <= summary_start < end:
+        return
+    pos = summary_start
+    try:
+        while pos < end:
+            op, length = _REC.unpack_from(buf, pos)
+            body = buf[pos + 9:pos + 9 + length]
+            if op == OP_SCHEMA:
+                (sid,) = _U16.unpack_from(body, 0)
+                scanner.schemas[sid], _ = _string(body, 2)
+            elif op == OP_CHANNEL:
+                scanner.channel(body)
+            pos += 9 + length
+    except (struct.error, UnicodeDecodeError):
+        return
+    scanner.channels_known = True
 
 
 def scan(path: Path | str, topics: Iterable[str] | None = None) -> RawSession:
@@ -229,6 +354,7 @@ def scan(path: Path | str, topics: Iterable[str] | None = None) -> RawSession:
         raise McapFormatError(f"{path}: not an MCAP file (bad magic bytes)")
     scanner = _Scanner(path, set(topics) if topics is not None else None)
     buf = bytes(data)
+    _read_summary_channels(scanner, buf)
     try:
         finished = scanner.records(buf, len(MAGIC), len(buf), top=True)
     except (struct.error, UnicodeDecodeError) as exc:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import bisect
 import json
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -66,6 +67,26 @@ def _decode_all(payloads: list[bytes]) -> tuple[list[Any], int]:
         return out, bad
 
 
+_NUMBER = rb"(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?)"
+
+
+def _column_by_regex(payloads: list[bytes], name: str) -> np.ndarray | None:
+    """``"name":<number>`` of every payload, or None unless each holds exactly one.
+
+    The payloads are joined with newlines (which compact JSON never holds) and each match
+    runs from the key to the end of its payload, so no payload yields two matches; with as
+    many key occurrences and matches as payloads, match ``i`` belongs to payload ``i``.
+    """
+    key = re.escape(json.dumps(name).encode())
+    joined = b"\n".join(payloads) + b"\n"
+    if joined.count(key) != len(payloads) or joined.count(b"\n") != len(payloads):
+        return None  # some payload lacks the key or repeats it (or holds a newline)
+    found = re.findall(key + rb"\s*:\s*" + _NUMBER + rb"\s*[,}][^\n]*\n", joined)
+    if len(found) != len(payloads):
+        return None
+    return np.array(found, dtype=np.float64)
+
+
 @dataclass
 class Stream:
     """One topic's messages inside a time window."""
@@ -90,8 +111,11 @@ class Stream:
 
     @property
     def bad_payloads(self) -> int:
-        return self._decoded[1] + sum(1 for r in self._decoded[0]
-                                      if r is not None and not isinstance(r, dict))
+        """Payloads that are not JSON objects (a cheap framing check unless already decoded)."""
+        if "_decoded" in self.__dict__:
+            return self._decoded[1] + sum(1 for r in self._decoded[0]
+                                          if r is not None and not isinstance(r, dict))
+        return sum(1 for p in self.payloads if not (p[:1] == b"{" and p[-1:] == b"}"))
 
     @property
     def t_s(self) -> np.ndarray:
@@ -99,7 +123,17 @@ class Stream:
         return (self.log_ns - self.t0_ns) / 1e9
 
     def column(self, name: str) -> np.ndarray:
-        """Field ``name`` as float64 aligned with :attr:`log_ns` (NaN where missing/invalid)."""
+        """Field ``name`` as float64 aligned with :attr:`log_ns` (NaN where missing/invalid).
+
+        Fast path: our payloads are compact JSON objects, so when a regular expression finds
+        ``"name":<number>`` exactly once in every payload, those numbers are the column (one
+        C-level scan instead of decoding every message). Any other case (a missing field,
+        ``null``, a nested object with the same key) falls back to the decoded records.
+        """
+        if self.payloads and "_decoded" not in self.__dict__:
+            fast = _column_by_regex(self.payloads, name)
+            if fast is not None:
+                return fast
         out = np.full(len(self.payloads), np.nan)
         for i, r in enumerate(self._decoded[0]):
             if isinstance(r, dict):
