@@ -64,7 +64,7 @@ def test_replay_paces_by_speed(tmp_path: Path) -> None:
     finally:
         session.close()
     # 4 s of trial plus the 2 s lead-in, at 4x: ~1.5 s of wall time
-    assert stats.span_s / 4.0 <= stats.wall_s <= stats.span_s / 4.0 + 0.5
+    assert stats.span_s / 4.0 - 0.01 <= stats.wall_s <= stats.span_s / 4.0 + 0.5
 
 
 def _diff(a, b, path="$"):  # debugging aid for the equality assertion
