@@ -284,22 +284,65 @@ def rasterize_ink(wp: Workpiece, segments: np.ndarray | list) -> np.ndarray:
     return mask & _plate(wp)
 
 
+_BATCH_WINDOW_PX = 48 * 48
+"""Segments whose pixel box has at most this many pixels are painted together (vectorised)."""
+
+
 def paint_ink(wp: Workpiece, mask: np.ndarray, segments: np.ndarray | list) -> None:
-    """Set, in place, every pixel of ``mask`` within a segment's capsule (not plate-clipped)."""
+    """Set, in place, every pixel of ``mask`` within a segment's capsule (not plate-clipped).
+
+    Pixel ``(row, col)`` is painted by segment ``a -> b`` of radius ``r`` when its centre
+    ``p`` satisfies ``|p - (a + t (b - a))| <= r`` with
+    ``t = clip((p - a).(b - a) / |b - a|^2, 0, 1)`` (``t = 0`` for a point deposit), tested
+    inside the segment's box ``[min(u) - r, max(u) + r] x [min(v) - r, max(v) + r]``.
+    Short segments (box up to ``_BATCH_WINDOW_PX`` pixels, e.g. one frame of a stroke) are
+    evaluated together in one array operation; the arithmetic is the same either way.
+    """
     seg = np.asarray(segments, dtype=float).reshape(-1, 5)
+    if len(seg) == 0:
+        return
     rows, cols = wp.shape_px
-    u, v = pixel_centres(wp)
     ppm, H = wp.px_per_m, wp.height_m
-    for u0, v0, u1, v1, r in seg:
-        c0 = max(int(math.ceil((min(u0, u1) - r) * ppm - 0.5)), 0)
-        c1 = min(int(math.floor((max(u0, u1) + r) * ppm - 0.5)), cols - 1)
-        r0 = max(int(math.ceil((H - max(v0, v1) - r) * ppm - 0.5)), 0)
-        r1 = min(int(math.floor((H - min(v0, v1) + r) * ppm - 0.5)), rows - 1)
-        if c0 > c1 or r0 > r1:
-            continue
-        uu, vv = np.meshgrid(u[c0:c1 + 1], v[r0:r1 + 1])
-        d = _segment_distance(uu, vv, np.array([u0, v0]), np.array([u1, v1]))
-        mask[r0:r1 + 1, c0:c1 + 1] |= d <= r
+    u0, v0, u1, v1, r = seg.T
+    c0 = np.maximum(np.ceil((np.minimum(u0, u1) - r) * ppm - 0.5), 0)
+    c1 = np.minimum(np.floor((np.maximum(u0, u1) + r) * ppm - 0.5), cols - 1)
+    r0 = np.maximum(np.ceil((H - np.maximum(v0, v1) - r) * ppm - 0.5), 0)
+    r1 = np.minimum(np.floor((H - np.minimum(v0, v1) + r) * ppm - 0.5), rows - 1)
+    ok = (c0 <= c1) & (r0 <= r1)
+    n_c = np.where(ok, c1 - c0 + 1, 0).astype(np.int64)
+    n_r = np.where(ok, r1 - r0 + 1, 0).astype(np.int64)
+    small = ok & (n_c * n_r <= _BATCH_WINDOW_PX) & (len(seg) > 8)  # few: the loop is faster
+    u, v = pixel_centres(wp)
+    for i in np.flatnonzero(ok & ~small):
+        ci0, ci1, ri0, ri1 = int(c0[i]), int(c1[i]), int(r0[i]), int(r1[i])
+        uu, vv = np.meshgrid(u[ci0:ci1 + 1], v[ri0:ri1 + 1])
+        d = _segment_distance(uu, vv, seg[i, :2], seg[i, 2:4])
+        mask[ri0:ri1 + 1, ci0:ci1 + 1] |= d <= r[i]
+    all_small = np.flatnonzero(small)
+    for start in range(0, len(all_small), 256):  # chunks keep the temporaries in cache
+        _paint_window(mask, seg, all_small[start:start + 256], c0, c1, r0, r1, n_c, n_r, u, v)
+
+
+def _paint_window(mask: np.ndarray, seg: np.ndarray, idx: np.ndarray, c0: np.ndarray,
+                  c1: np.ndarray, r0: np.ndarray, r1: np.ndarray, n_c: np.ndarray,
+                  n_r: np.ndarray, u: np.ndarray, v: np.ndarray) -> None:
+    """Vectorised :func:`paint_ink` of the short segments ``idx`` over a common window."""
+    rows, cols = mask.shape
+    u0, v0, u1, v1, r = seg.T
+    wc, wr = int(n_c[idx].max()), int(n_r[idx].max())
+    cc = c0[idx, None, None].astype(np.int64) + np.arange(wc)[None, None, :]
+    rr = r0[idx, None, None].astype(np.int64) + np.arange(wr)[None, :, None]
+    inside = (cc <= c1[idx, None, None]) & (rr <= r1[idx, None, None])
+    cc_safe, rr_safe = np.minimum(cc, cols - 1), np.minimum(rr, rows - 1)
+    pu, pv = u[cc_safe], v[rr_safe]
+    a0, a1 = u0[idx, None, None], v0[idx, None, None]
+    d0, d1 = (u1 - u0)[idx, None, None], (v1 - v0)[idx, None, None]
+    length2 = d0 * d0 + d1 * d1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(length2 == 0.0, 0.0,
+                     np.clip(((pu - a0) * d0 + (pv - a1) * d1) / length2, 0.0, 1.0))
+    hit = inside & (np.hypot(pu - (a0 + t * d0), pv - (a1 + t * d1)) <= r[idx, None, None])
+    mask[np.broadcast_to(rr_safe, hit.shape)[hit], np.broadcast_to(cc_safe, hit.shape)[hit]] = True
 
 
 def render_image(wp: Workpiece, weld: np.ndarray | None = None) -> np.ndarray:
@@ -400,7 +443,8 @@ def score_weld(wp: Workpiece, weld: np.ndarray) -> WeldScore:
         raise ValueError(f"{wp.id}: weld mask shape {W.shape} != raster {T.shape}")
     WT = W & T
     cs = cross_sections(wp)
-    welded = np.any(WT[cs.row, cs.col] & cs.valid, axis=1)
+    present = np.any(T[cs.row, cs.col] & cs.valid, axis=1)  # all of them for a seam band
+    welded = np.any(WT[cs.row, cs.col] & cs.valid, axis=1)[present]
     K = len(welded)
     unwelded = int(K - welded.sum())
     px = wp.pixel_area_m2
