@@ -183,15 +183,55 @@ def _plain(value: Any) -> Any:
 
 
 def _tables(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
-    from replay import study_tables
+    """Tables 3-5 layouts per gait: CSV files, terminal text and report-ready tables."""
+    from replay import study_tables as st
 
-    return study_tables.build_and_write(rows, out / "tables")
+    study = st.build_study_tables(rows)
+    st.write_all_csv(study, out / "tables")
+    report: dict[str, Any] = {}
+    for gait, by_name in study.tables.items():
+        report[gait] = {"tables": [_report_table(t, st) for t in by_name.values()]}
+    return {"text": [st.render_study_text(study)], "gaits": report,
+            "data": study.to_dict(), "n_rows": study.n_rows, "notes": study.notes}
+
+
+def _report_table(table: Any, st: Any) -> dict[str, Any]:
+    """One study table as ``{name, title, columns, rows, notes}`` for the HTML report."""
+    columns = ["Metric", *[f"TOI {t} ({table.cases[t]})" for t in table.tois]]
+    body = []
+    for row in table.rows:
+        body.append([f"{row.label} ({row.unit})",
+                     *[st._cell_text(c, table.show_se) for c in row.cells]])
+    for metric, by_subject in table.per_subject.items():
+        for subject, by_toi in by_subject.items():
+            body.append([f"{subject} {metric}", *[st.fmt_num(by_toi[t]) for t in table.tois]])
+    notes = [f"{row.label} {t.scope}: {st._test_text(t)}" for row in table.rows
+             for t in row.tests]
+    notes.append(f"{len(table.subjects)} subjects; cells: mean +- SD"
+                 + (" [SE]" if table.show_se else "") + " (n)")
+    return {"name": f"{table.gait}_{table.name}", "title": f"{table.gait}: {table.title}",
+            "columns": columns, "rows": body, "notes": notes}
 
 
 def _fits(curves: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:
+    """Table 6 per gait: LQR parameters fitted to the TOI-mean IP curves."""
     from replay import study_fit
 
-    return study_fit.fit_and_write(curves, out / "tables")
+    rows: list[dict[str, Any]] = []
+    for gait in sorted({c["gait"] for c in curves}):
+        by_toi: dict[int, list[dict[str, Any]]] = {}
+        for c in curves:
+            if c["gait"] == gait:
+                by_toi.setdefault(int(c["toi"]), []).append(
+                    {"frequency_hz": c["frequencies_hz"], "ip_ratio": c["ip_ratio"]})
+        try:
+            fitted = study_fit.fit_table6(by_toi, gait=gait)
+        except study_fit.StudyFitError as exc:
+            rows.append({"gait": gait, "error": str(exc)})
+            continue
+        study_fit.write_table6_csv(fitted, out / "tables" / f"{gait}_table6_fits.csv")
+        rows.extend(r.to_dict(curves=True) for r in fitted)
+    return rows
 
 
 def _report(summary: dict[str, Any], out: Path) -> Path:
@@ -199,4 +239,6 @@ def _report(summary: dict[str, Any], out: Path) -> Path:
     from replay.session_figures import study_figures
 
     figures = study_figures(summary, out)
-    return write_study_report(summary, out, {k: out / v for k, v in figures.items()})
+    study = {"gaits": summary["tables"].get("gaits", {}), "fits": summary["fits"],
+             "sessions": summary["sessions"]}
+    return write_study_report(study, out, {k: out / v for k, v in figures.items()})

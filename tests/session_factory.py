@@ -61,20 +61,52 @@ def _trial_fields(index: int, toi: int) -> dict:
             "exo_mode": "stiffness" if "Exo" in CASES[toi] else "off", "duration_s": 20.0}
 
 
-def _put(rec: SessionRecorder, topic: str, msg: dict, t_ns: int) -> None:
+class _DirectWriter:
+    """The recorder's file layout (JSON channels, zstd chunks, ``session`` metadata) written
+    straight through ``mcap``'s writer: for large benchmark sessions, 10x faster."""
+
+    def __init__(self, path: Path) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="exolab", library="exolab-tests")
+        self._channels: dict[str, int] = {}
+
+    def start(self, metadata: dict) -> None:
+        self._writer.add_metadata("session", {k: str(v) for k, v in metadata.items()})
+
+    def write(self, topic: str, msg: dict, *, log_time_ns: int, publish_time_ns: int) -> bool:
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channels[topic] = self._writer.register_channel(topic, "json", 0)
+        self._writer.add_message(cid, log_time_ns, json.dumps(msg, separators=(",", ":"))
+                                 .encode(), publish_time_ns)
+        return True
+
+    def close(self) -> None:
+        self._writer.finish()
+        self._file.close()
+
+
+def _put(rec: SessionRecorder | _DirectWriter, topic: str, msg: dict, t_ns: int) -> None:
     while not rec.write(topic, msg, log_time_ns=t_ns, publish_time_ns=t_ns):
         import time
 
         time.sleep(0.001)
 
 
-def write_session(path: Path, spec: SyntheticSpec | None = None) -> Path:
-    """Write a synthetic session to ``path``; returns the path."""
+def write_session(path: Path, spec: SyntheticSpec | None = None, *,
+                  direct: bool = False) -> Path:
+    """Write a synthetic session to ``path`` with the runtime recorder (``direct``: with the
+    mcap writer itself, much faster for benchmark-sized sessions); returns the path."""
     from scenes_spec.workpieces import get_workpiece
 
     spec = spec or SyntheticSpec()
     rng = np.random.default_rng(spec.seed)
-    rec = SessionRecorder(path, health_interval_s=0.0, fsync=False)
+    rec: SessionRecorder | _DirectWriter = (
+        _DirectWriter(path) if direct else SessionRecorder(path, health_interval_s=0.0,
+                                                           fsync=False))
     rec.start({"subject": spec.subject, "gait": spec.gait, "protocols": "A,B",
                "seed": spec.seed})
     t = T0_NS
