@@ -398,7 +398,8 @@ def plot_sway_ellipses(metrics: Mapping[str, Any], out_dir: Path | str, kind: st
     ``kind="cop"`` draws ``sway.cop_xy_m`` with ``sway.cop_ellipse`` (plotted in cm, area in
     cm²); ``kind="acc"`` draws ``sway.acc_xy_mps2`` with ``sway.acc_ellipse`` (plotted in
     cm/s², area in cm²/s⁴). The ellipse centre and semi-axes are taken in the units of the
-    samples (m or m/s²) and the angle from the x (ML) axis. Returns the written path.
+    samples (m or m/s²) and the angle from the x axis (lab axes of scenes_spec.conventions:
+    x anterior, A-P; y to the left, M-L). Returns the written path.
     """
     if kind not in _SWAY_KINDS:
         raise ValueError(f"kind must be one of {sorted(_SWAY_KINDS)}, not {kind!r}")
@@ -407,7 +408,8 @@ def plot_sway_ellipses(metrics: Mapping[str, Any], out_dir: Path | str, kind: st
 
     def body(fig: Figure) -> None:
         unit = _SWAY_KINDS[kind][4]
-        for ax, toi in zip(_toi_grid(fig, f"ML ({unit})", f"AP ({unit})"), TOIS, strict=True):
+        axes = _toi_grid(fig, f"A-P, x ({unit})", f"M-L, y ({unit})")
+        for ax, toi in zip(axes, TOIS, strict=True):
             _sway_panel(ax, toi, groups[toi], kind)
         _suptitle(fig, metrics, f"{_SWAY_KINDS[kind][6]} with 95 % ellipse")
 
