@@ -51,6 +51,8 @@ def session_metrics(session: SessionData, out_dir: Path | None = None) -> dict[s
     com = com_height_m(session.gait)
     trials = [trial_metrics(t, session, out_dir=out_dir, com_m=com) for t in session.trials]
     notes = [str(m.get("text", "")) for _, m in session.markers if m.get("kind") == "note"]
+    questionnaires = {str(m.get("phase")): {k: v for k, v in m.items() if k != "kind"}
+                      for _, m in session.markers if m.get("kind") == "questionnaire"}
     doc = {
         "schema": "exolab.metrics/1",
         "generated_by": software_versions(),
@@ -63,6 +65,7 @@ def session_metrics(session: SessionData, out_dir: Path | None = None) -> dict[s
             "trials_completed": sum(1 for t in trials if t["status"] == "completed"),
             "trials_interrupted": sum(1 for t in trials if t["status"] != "completed"),
             "notes": notes,
+            "questionnaires": questionnaires,
         },
         "trials": trials,
     }

@@ -36,6 +36,9 @@ class SessionOutcome:
     error: str | None = None
     rows: list[dict[str, Any]] = field(default_factory=list)
     curves: list[dict[str, Any]] = field(default_factory=list)
+    questionnaires: dict[str, Any] = field(default_factory=dict)
+    subject: str = ""
+    gait: str = ""
     seconds: float = 0.0
 
 
@@ -55,7 +58,9 @@ def _score_one(path: str, out_dir: str, figures: bool) -> SessionOutcome:
                            "gait": res.metrics["session"]["gait"], "toi": t["toi"],
                            "case": t["case"], "frequencies_hz": ip["frequencies_hz"],
                            "ip_ratio": ip["ip_ratio"]})
+    info = res.metrics["session"]
     return SessionOutcome(path, out_dir, True, None, res.rows, curves,
+                          info.get("questionnaires", {}), info["subject"], info["gait"],
                           time.perf_counter() - t0)
 
 
@@ -159,6 +164,10 @@ def score_study(paths: Sequence[Path | str], out_dir: Path | str, *,
     curves = [c for o in outcomes if o.ok for c in o.curves]
     write_trials_csv(rows, out / "trials.csv")
     tables = _tables(rows, out)
+    q_table = questionnaire_table([o for o in outcomes if o.ok])
+    if q_table is not None:
+        _write_generic_csv(q_table, out / "tables" / "questionnaires.csv")
+        tables.setdefault("gaits", {}).setdefault("all", {"tables": []})["tables"].append(q_table)
     fits = _fits(curves, out) if fit else []
     summary = {
         "schema": "exolab.study/1",
@@ -193,6 +202,54 @@ def _tables(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
         report[gait] = {"tables": [_report_table(t, st) for t in by_name.values()]}
     return {"text": [st.render_study_text(study)], "gaits": report,
             "data": study.to_dict(), "n_rows": study.n_rows, "notes": study.notes}
+
+
+def questionnaire_table(outcomes: Sequence[SessionOutcome]) -> dict[str, Any] | None:
+    """Table 5 layout: per subject, the pre-session subscale sums, plus the mean +- SD.
+
+    Columns are the subjects (``gait`` noted), rows ``<instrument> <subscale>``; simulated or
+    placeholder answers are said so in the notes.
+    """
+    from replay.stats import describe
+
+    per_subject: dict[str, dict[str, int]] = {}
+    sources: set[str] = set()
+    placeholder = False
+    for o in outcomes:
+        pre = o.questionnaires.get("pre")
+        if not pre or not pre.get("scores"):
+            continue
+        sources.add(str(pre.get("source")))
+        placeholder = placeholder or bool(pre.get("placeholder"))
+        for qid, subs in pre["scores"].items():
+            for sub, value in subs.items():
+                per_subject.setdefault(f"{o.subject} ({o.gait})", {})[f"{qid} {sub}"] = value
+    if not per_subject:
+        return None
+    subjects = sorted(per_subject)
+    keys = sorted({k for v in per_subject.values() for k in v})
+    rows = []
+    for k in keys:
+        values = [per_subject[s].get(k) for s in subjects]
+        d = describe([v for v in values if v is not None])
+        summary = "-" if d.mean is None else f"{d.mean:.1f} +- {d.sd or 0:.1f} ({d.n})"
+        rows.append([k, *["-" if v is None else str(v) for v in values], summary])
+    notes = [f"pre-session subscale sums; answers from: {', '.join(sorted(sources))}"]
+    if placeholder:
+        notes.append("placeholder item wording (not the licensed instruments): totals are not "
+                     "comparable with the paper's")
+    return {"name": "questionnaires", "title": "Subject questionnaire results (Table 5)",
+            "columns": ["Scale", *subjects, "mean +- SD (n)"], "rows": rows, "notes": notes}
+
+
+def _write_generic_csv(table: dict[str, Any], path: Path) -> None:
+    import csv
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(table["columns"])
+        w.writerows(table["rows"])
 
 
 def _report_table(table: Any, st: Any) -> dict[str, Any]:

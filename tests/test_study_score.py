@@ -18,8 +18,10 @@ def sessions(tmp_path_factory) -> list[Path]:
     d = tmp_path_factory.mktemp("study")
     out = []
     for k, (hr, sy) in enumerate([(0.8, 0.002), (0.75, 0.003), (0.7, 0.0025)]):
+        marker = {"kind": "questionnaire", "phase": "pre", "source": "simulated",
+                  "placeholder": True, "answers": {}, "scores": {"jgf": {"fear": 30 + k}}}
         spec = SyntheticSpec(subject=f"S0{k + 1}", tois=(1, 2, 5, 6), trial_s=10.0,
-                             ibi_s=hr, sy_m=sy, seed=10 + k)
+                             ibi_s=hr, sy_m=sy, seed=10 + k, extra_markers=[marker])
         out.append(write_session(d / f"S0{k + 1}_stance_x.mcap", spec))
     return out
 
@@ -39,6 +41,10 @@ def test_study_tables_fits_and_report(sessions, tmp_path) -> None:
     assert (tmp_path / "tables" / "stance_ellipses.csv").is_file()
     assert {r["toi"] for r in res.fits} == {1, 2, 5, 6}
     assert (tmp_path / "tables" / "stance_table6_fits.csv").is_file()
+    q = res.tables["gaits"]["all"]["tables"][0]
+    assert q["columns"][1:4] == ["S01 (stance)", "S02 (stance)", "S03 (stance)"]
+    assert q["rows"] == [["jgf fear", "30", "31", "32", "31.0 +- 1.0 (3)"]]
+    assert (tmp_path / "tables" / "questionnaires.csv").is_file()
     assert res.report_path is not None and res.report_path.is_file()
     html = res.report_path.read_text()
     assert "Table 6" in html or "alpha" in html
