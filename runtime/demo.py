@@ -1,5 +1,6 @@
 """``make demo``: a full simulated stance session (Protocols A and B, 8 TOIs), recorded and
-looked at; then the science-core checks on the shared reference data.
+scored (``exolab score``: metrics, tables, figures, report); then the science-core checks on
+the shared reference data.
 
 Environment: ``EXOLAB_DEMO_SPEED`` (default ``max``), ``EXOLAB_DEMO_TRIAL_S`` (override the
 60 s trials, e.g. for a quick look), ``EXOLAB_DEMO_OUT`` (default ``out/demo``).
@@ -11,7 +12,8 @@ import os
 import time
 from pathlib import Path
 
-from replay.quicklook import format_rows, quicklook
+from replay.score import score_session
+from runtime.commands.score import trial_table
 from runtime.session import RunOptions, main_echo, run_session
 
 
@@ -28,12 +30,20 @@ def main() -> int:
     wall = time.monotonic() - t0
     print(f"\nsession file: {result.path} ({wall:.0f} s wall)")
     print("messages per stream: " + ", ".join(f"{k} {v}" for k, v in sorted(result.counts.items())))
-    print("\nper-trial first look (full scoring: `exolab score`, issue 5):")
-    print(format_rows(quicklook(result.path)))
+    t0 = time.monotonic()
+    scored = score_session(result.path, out / "score")
+    print(f"\nscored in {time.monotonic() - t0:.1f} s (`exolab score {result.path} --out "
+          f"{out / 'score'}`):")
+    print(trial_table(scored.rows))
+    for t in scored.metrics["trials"]:
+        for name, why in t["not_computed"].items():
+            print(f"  trial {t['index']} TOI {t['toi']}: {name} not computed: {why}")
     print("\nscience core on the shared reference data:")
     from runtime import demo_science
 
     demo_science.main()
+    print(f"\nmetrics: {scored.metrics_path}")
+    print(f"report:  {scored.report_path}")
     return 0
 
 

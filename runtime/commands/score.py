@@ -11,7 +11,8 @@ from runtime.commands import InputError, aligned_table, echo_json, format_number
 from runtime.commands.protocol import study
 
 
-def _trial_table(rows: list[dict]) -> str:
+def trial_table(rows: list[dict]) -> str:
+    """The per-trial rows of a scored session as a terminal table."""
     headers = ["#", "TOI", "case", "status", "sway cm2", "acc cm2/s4", "CF Hz", "HFA",
                "HR bpm", "exo Nm", "weld acc", "compl %"]
     body = []
@@ -55,7 +56,7 @@ def score(session_file: Path, out: Path, no_figures: bool, as_json: bool) -> Non
     click.echo(f"{session_file.name}: subject {s['subject']}, {s['gait']}, "
                f"{s['trials_completed']} completed / {s['trials_interrupted']} interrupted "
                f"trials, file {state}")
-    click.echo(_trial_table(res.rows))
+    click.echo(trial_table(res.rows))
     for t in res.metrics["trials"]:
         for name, why in t["not_computed"].items():
             click.echo(f"  trial {t['index']} TOI {t['toi']}: {name} not computed: {why}")
