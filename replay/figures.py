@@ -35,6 +35,9 @@ from __future__ import annotations
 
 import functools
 import math
+import multiprocessing as mp
+import os
+import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -672,24 +675,51 @@ def plot_weld_summary(metrics: Mapping[str, Any], out_dir: Path | str,
 # --------------------------------------------------------------------------- all
 
 
-def write_session_figures(metrics: Mapping[str, Any], out_dir: Path | str) -> dict[str, Path]:
+def _figure_jobs(metrics: Mapping[str, Any]) -> list[tuple[str, Callable[..., Path], tuple]]:
+    """The session's figures as ``(name, function, extra args)``, heaviest first."""
+    trials = _trials(metrics)
+    jobs: list[tuple[str, Callable[..., Path], tuple]] = [
+        ("sway_cop", plot_sway_ellipses, ("cop",)),
+        ("sway_acc", plot_sway_ellipses, ("acc",)),
+        ("ip_curves", plot_ip_curves, ()),
+        ("cop_psd", plot_cop_psd, ()),
+        ("heart_rate", plot_heart_rate, ()),
+    ]
+    if any(_section(t, "exo") or str(t.get("exo_mode", "off")).lower() not in ("off", "none", "")
+           for t in trials):
+        jobs.insert(1, ("exo_torque", plot_exo_torque, ()))
+    if any(t.get("task") == "welding" or _section(t, "weld") for t in trials):
+        jobs.append(("weld_summary", plot_weld_summary, ()))
+    return jobs
+
+
+def _run_jobs(metrics: Mapping[str, Any], out: Path,
+              jobs: list[tuple[str, Callable[..., Path], tuple]]) -> dict[str, Path]:
+    return {name: fn(metrics, out, *args) for name, fn, args in jobs}
+
+
+def write_session_figures(metrics: Mapping[str, Any], out_dir: Path | str, *,
+                          processes: int | None = None) -> dict[str, Path]:
     """Write every session figure into ``out_dir``; returns ``{name: path}`` (see FIGURE_FILES).
 
     The weld summary is drawn only when the session has a welding trial, the exo torque only
     when a trial has an ``exo`` section or an exo mode other than ``off``/``none``.
+
+    ``processes`` (default: 2 where ``fork`` exists, the machine has 2+ CPUs and this process
+    runs no other thread; else 1): the figures are split between forked children, which
+    inherit the imported matplotlib and the metrics, so the drawing (CPU-bound, under the
+    GIL) runs on several cores. The output is byte-identical either way.
     """
     out = Path(out_dir)
-    trials = _trials(metrics)
-    paths = {
-        "ip_curves": plot_ip_curves(metrics, out),
-        "sway_cop": plot_sway_ellipses(metrics, out, "cop"),
-        "sway_acc": plot_sway_ellipses(metrics, out, "acc"),
-        "cop_psd": plot_cop_psd(metrics, out),
-        "heart_rate": plot_heart_rate(metrics, out),
-    }
-    if any(_section(t, "exo") or str(t.get("exo_mode", "off")).lower() not in ("off", "none", "")
-           for t in trials):
-        paths["exo_torque"] = plot_exo_torque(metrics, out)
-    if any(t.get("task") == "welding" or _section(t, "weld") for t in trials):
-        paths["weld_summary"] = plot_weld_summary(metrics, out)
-    return paths
+    jobs = _figure_jobs(metrics)
+    n = processes if processes is not None else (
+        2 if (os.cpu_count() or 1) >= 2 and "fork" in mp.get_all_start_methods() else 1)
+    # forking a process with other threads running can deadlock the child: draw in-process
+    if n <= 1 or len(jobs) < 2 or mp.current_process().daemon or threading.active_count() > 1:
+        return _run_jobs(metrics, out, jobs)
+    shares = [jobs[i::n] for i in range(n)]
+    ctx = mp.get_context("fork")
+    with ctx.Pool(n) as pool:
+        parts = pool.starmap(_run_jobs, [(metrics, out, share) for share in shares])
+    merged = {k: v for part in parts for k, v in part.items()}
+    return {name: merged[name] for name, _, _ in jobs}
