@@ -311,7 +311,7 @@ def test_sparse_sections_never_crash_and_say_not_computed(
         real(ax, text)
 
     monkeypatch.setattr(figures, "_note", spy)
-    paths = write_session_figures(sparse_metrics(), tmp_path)
+    paths = write_session_figures(sparse_metrics(), tmp_path, processes=1)  # spy: same process
     assert set(paths) == set(FIGURE_FILES)
     joined = " | ".join(notes)
     assert "not computed: force plate stream missing" in joined
