@@ -1,30 +1,35 @@
 """The runtime's Zenoh bus: publish device samples, dispatch everything received, commands.
 
-Wire format of a device sample on ``exolab/<rig>/<device>/<stream>``: the payload is the
-sample's JSON object (its device counter included as ``counter``), and the Zenoh *attachment*
-carries the times, 16 bytes little-endian ``<q log_time_ns><q publish_time_ns>``. The
-recorder writes the payload bytes as they are (no decode and re-encode); consumers that need
-the values decode them lazily (:attr:`BusMessage.data`).
+Wire format of device samples on ``exolab/<rig>/<device>/<stream>``: one Zenoh message
+carries ``n >= 1`` samples of one stream (D28). The payload is the samples' compact JSON
+objects (each with its device counter as ``counter``) joined by ``b"\n"`` (JSON Lines; the
+encoder, :mod:`runtime.jsonio`, never writes a raw newline), and the Zenoh *attachment*
+carries every sample's own times, ``n`` times 16 bytes little-endian
+``<q log_time_ns><q publish_time_ns>``. A single sample (``n = 1``) is therefore exactly one
+JSON object with a 16-byte attachment. The recorder writes each sample's payload bytes as
+they are (no decode and re-encode) as its own MCAP message; consumers that need the values
+decode them lazily (:attr:`BusMessage.data`).
 
 Messages of peers that speak a contract of their own (the VR scene, see ``scenes_spec.vr``)
 have no attachment; the bus stamps them with the host receive time and takes
 ``device_time_ns`` (when present) as the publish time.
 
 Never block in a Zenoh callback: the subscriber callback only enqueues the raw bytes; one
-dispatcher thread decodes and calls the sinks (recorder, safety monitor, status line). Sinks
-must be quick; the queue is bounded and overflow is counted, never blocking Zenoh.
+dispatcher thread splits and calls the sinks (recorder, safety monitor, status line). Batch
+sinks (:meth:`Bus.add_batch_sink`) get one :class:`BusBatch` per Zenoh message; message
+sinks (:meth:`Bus.add_sink`) get every sample as its own :class:`BusMessage`, in order.
+Sinks must be quick; the queue is bounded and overflow is counted, never blocking Zenoh.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import math
 import queue
 import struct
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +51,8 @@ from scenes_spec.keys import (
     liveliness_key,
     stream_key,
 )
+
+from .jsonio import dumps
 
 
 class BusMessage:
@@ -77,7 +84,49 @@ class BusMessage:
         return value if isinstance(value, int) else None
 
 
+class BusBatch:
+    """The samples of one stream that came in one Zenoh message (``n >= 1``, in order).
+
+    ``payloads[i]`` is sample ``i``'s JSON bytes, ``log_times[i]`` / ``publish_times[i]``
+    its times (ns). :meth:`messages` gives them as :class:`BusMessage` objects.
+    """
+
+    __slots__ = ("_messages", "device", "log_times", "payloads", "publish_times", "stream",
+                 "topic")
+
+    def __init__(self, device: str, stream: str, payloads: Sequence[bytes],
+                 log_times: Sequence[int], publish_times: Sequence[int],
+                 messages: list[BusMessage] | None = None) -> None:
+        self.device = device
+        self.stream = stream
+        self.topic = f"/{device}/{stream}"
+        self.payloads = payloads
+        self.log_times = log_times
+        self.publish_times = publish_times
+        self._messages = messages
+
+    def __len__(self) -> int:
+        return len(self.payloads)
+
+    def messages(self) -> list[BusMessage]:
+        """Every sample as a :class:`BusMessage` (built once)."""
+        if self._messages is None:
+            d, s = self.device, self.stream
+            self._messages = [BusMessage(d, s, t, p, body) for t, p, body in
+                              zip(self.log_times, self.publish_times, self.payloads,
+                                  strict=True)]
+        return self._messages
+
+    def last(self) -> BusMessage:
+        """The newest sample."""
+        if self._messages is not None:
+            return self._messages[-1]
+        return BusMessage(self.device, self.stream, self.log_times[-1],
+                          self.publish_times[-1], self.payloads[-1])
+
+
 BusSink = Callable[[BusMessage], None]
+BatchSink = Callable[[BusBatch], None]
 
 
 class CommandError(RuntimeError):
@@ -106,6 +155,7 @@ class Bus:
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
         self._sinks: list[BusSink] = []
+        self._batch_sinks: list[BatchSink] = []
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._subscriber = None
         self._dispatcher: threading.Thread | None = None
@@ -131,9 +181,33 @@ class Bus:
         return pub
 
     def publish_sample(self, sample: Sample) -> None:
-        """Publish a driver's sample on its stream key."""
-        self.publish(sample.device, sample.stream, sample.data, log_time_ns=sample.log_time_ns,
-                     publish_time_ns=sample.publish_time_ns, counter=sample.counter)
+        """Publish one driver sample on its stream key."""
+        self.publish_batch(sample.device, sample.stream, [encode_sample(sample)],
+                           [sample.log_time_ns], [sample.publish_time_ns or sample.log_time_ns])
+
+    def publish_samples(self, samples: Sequence[Sample]) -> None:
+        """Publish samples of one device stream (same ``device`` and ``stream``) as one
+        message; each keeps its own times and counter."""
+        if not samples:
+            return
+        first = samples[0]
+        self.publish_batch(first.device, first.stream, [encode_sample(s) for s in samples],
+                           [s.log_time_ns for s in samples],
+                           [s.publish_time_ns or s.log_time_ns for s in samples])
+
+    def publish_batch(self, device: str, stream: str, payloads: Sequence[bytes],
+                      log_times: Sequence[int], publish_times: Sequence[int]) -> None:
+        """Publish already-encoded samples of one stream as one message (module docstring)."""
+        n = len(payloads)
+        if not n:
+            return
+        times: list[int] = [0] * (2 * n)
+        times[0::2] = log_times
+        times[1::2] = publish_times
+        body = payloads[0] if n == 1 else b"\n".join(payloads)
+        self._publisher(stream_key(device, stream, self.rig)).put(
+            body, attachment=struct.pack(f"<{2 * n}q", *times))
+        self.published += n
 
     def publish(self, device: str, stream: str, data: Mapping[str, Any], *,
                 log_time_ns: int | None = None, publish_time_ns: int | None = None,
@@ -141,19 +215,22 @@ class Bus:
         """Publish one payload in the envelope format."""
         t = self.clock.now_ns() if log_time_ns is None else int(log_time_ns)
         p = int(publish_time_ns) if publish_time_ns else t
-        if counter is not None and "counter" not in data:
-            data = {**data, "counter": counter}
-        body = json.dumps(data, separators=(",", ":"), default=_default,
-                          allow_nan=False).encode() if _finite_ok(data) else json.dumps(
-            _finite(data), separators=(",", ":"), default=_default).encode()
-        self._publisher(stream_key(device, stream, self.rig)).put(
-            body, attachment=_TIMES.pack(t, p))
-        self.published += 1
+        self.publish_batch(device, stream, [encode_payload(data, counter)], [t], [p])
 
     # ------------------------------------------------------------------ receiving
     def add_sink(self, sink: BusSink) -> None:
-        """Deliver every received stream message to ``sink`` (from the dispatcher thread)."""
+        """Deliver every received sample to ``sink`` as a :class:`BusMessage` (from the
+        dispatcher thread)."""
         self._sinks.append(sink)
+        self._subscribe()
+
+    def add_batch_sink(self, sink: BatchSink) -> None:
+        """Deliver every received message to ``sink`` as a :class:`BusBatch` of its samples
+        (from the dispatcher thread; cheaper than :meth:`add_sink` for high-rate streams)."""
+        self._batch_sinks.append(sink)
+        self._subscribe()
+
+    def _subscribe(self) -> None:
         if self._subscriber is None:
             self._dispatcher = threading.Thread(target=self._dispatch, name="bus-dispatch",
                                                 daemon=True)
@@ -177,26 +254,42 @@ class Bus:
             if item is None:
                 return
             recv_ns, key, body, times = item
-            message = self._decode(recv_ns, key, body, times)
-            if message is None:
+            batch = self._decode(recv_ns, key, body, times)
+            if batch is None:
                 self.bad += 1
                 continue
-            self.received += 1
-            for sink in list(self._sinks):
+            self.received += len(batch)
+            for batch_sink in list(self._batch_sinks):
                 try:
-                    sink(message)
+                    batch_sink(batch)
                 except Exception:
                     self.bad += 1
+            if self._sinks:
+                for message in batch.messages():
+                    for sink in list(self._sinks):
+                        try:
+                            sink(message)
+                        except Exception:
+                            self.bad += 1
 
     def _decode(self, recv_ns: int, key: str, body: bytes,
-                times: bytes | None) -> BusMessage | None:
+                times: bytes | None) -> BusBatch | None:
         rest = key[self._prefix_len:]
         device, _, stream = rest.partition("/")
         if not device or not stream or "/" in stream or not body:
             return None
-        if times is not None and len(times) == _TIMES.size:
+        if times is not None and len(times) == _TIMES.size:  # one sample
             t, p = _TIMES.unpack(times)
-            return BusMessage(device, stream, t, p, body)
+            return BusBatch(device, stream, (body,), (t,), (p,))
+        if times is not None and len(times) % _TIMES.size == 0:
+            n = len(times) // _TIMES.size
+            payloads = body.split(b"\n")
+            if len(payloads) != n:
+                return None
+            values = struct.unpack(f"<{2 * n}q", times)
+            return BusBatch(device, stream, payloads, values[0::2], values[1::2])
+        if times is not None:
+            return None
         try:  # a contract peer (no attachment): stamp on receipt
             obj = json.loads(body)
         except (ValueError, UnicodeDecodeError):
@@ -204,8 +297,9 @@ class Bus:
         if not isinstance(obj, dict):
             return None
         publish = obj.get("device_time_ns")
-        return BusMessage(device, stream, recv_ns, int(publish) if publish else recv_ns, body,
-                          obj)
+        p = int(publish) if publish else recv_ns
+        return BusBatch(device, stream, (body,), (recv_ns,), (p,),
+                        [BusMessage(device, stream, recv_ns, p, body, obj)])
 
     def wait_idle(self, timeout_s: float = 2.0) -> None:
         """Wait until the dispatcher has handled everything received so far."""
@@ -272,25 +366,15 @@ class Bus:
 _TIMES = struct.Struct("<qq")
 
 
-def _finite_ok(data: Mapping[str, Any]) -> bool:
-    return all(not (isinstance(v, float) and not math.isfinite(v)) for v in data.values())
+def encode_payload(data: Mapping[str, Any], counter: int | None = None) -> bytes:
+    """The JSON bytes of ``data`` with ``counter`` added (unless ``data`` has one)."""
+    body = dumps(data if isinstance(data, dict) else dict(data))
+    if counter is None or "counter" in data:
+        return body
+    tail = b'"counter":%d}' % counter
+    return b"{" + tail if body == b"{}" else body[:-1] + b"," + tail
 
 
-def _finite(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
-def _default(value: Any) -> Any:
-    import numpy as np
-
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+def encode_sample(sample: Sample) -> bytes:
+    """A driver sample's bus payload (its data with its device counter)."""
+    return encode_payload(sample.data, sample.counter)

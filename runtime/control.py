@@ -14,7 +14,7 @@ from typing import Any
 
 from protocols.model import ExoSetting
 
-from .bus import Bus, BusMessage, CommandError
+from .bus import Bus, BusBatch, BusMessage, CommandError
 
 GAIN_NAMES = {"k_r_nm_per_rad": "k_r", "k_p_nm_per_rad": "k_p", "k_d_nm_s_per_rad": "k_d",
               "gamma": "gamma"}
@@ -45,6 +45,10 @@ class BusDeviceControl:
     def on_message(self, message: BusMessage) -> None:
         with self._lock:
             self._last_seen[message.topic] = self.bus.clock.now_ns()
+
+    def on_batch(self, batch: BusBatch) -> None:
+        with self._lock:
+            self._last_seen[batch.topic] = self.bus.clock.now_ns()
 
     def _log(self, command: str, payload: Any, ack: Any = None, error: str | None = None) -> None:
         record = {"command": command, "request": payload, "ok": error is None}

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import os
 import signal
@@ -30,6 +31,17 @@ from devices.registry import build_driver, load_config
 
 from .bus import Bus
 from .services import DeviceService, ExoService
+
+SWITCH_INTERVAL_S = float(os.environ.get("EXOLAB_SWITCH_INTERVAL_S", "0.01"))
+"""GIL switch interval of the device process, s (Python's default is 0.005).
+
+About fifteen threads share one GIL here (twins, drivers, the batcher, Zenoh handlers),
+nearly all of them waking many times a second to do a little work. With the default 5 ms a
+CPU-bound thread is asked to hand the GIL over every 5 ms and the hand-overs themselves
+(futex wake-ups, context switches) become a large part of the load; at ``--speed 4`` the
+process then falls behind (exoskeleton acknowledgements wait behind a backlog of telemetry,
+streams pause). 10 ms halves the forced hand-overs; threads that block on I/O (nearly all of
+them, after a few hundred microseconds) still hand it over at once (D29)."""
 
 
 def serve(config_path: Path | None, *, twin: bool, port: int, clock_spec: dict | None,
@@ -80,6 +92,7 @@ def serve(config_path: Path | None, *, twin: bool, port: int, clock_spec: dict |
             bus.serve("rig", "step_off", step_off)
             bus.serve("rig", "step_on", step_on)
         bus.serve("rig", "ping", lambda _: {"ok": True})
+        _freeze_heap()
         info = {"ready": True, "port": port, "devices": list(cfg.devices),
                 "vr_port": vr_port, "twin": twin}
         (announce or _print_json)(info)
@@ -94,6 +107,15 @@ def serve(config_path: Path | None, *, twin: bool, port: int, clock_spec: dict |
             bus.close()
         if rig is not None:
             rig.stop()
+
+
+def _freeze_heap() -> None:
+    """Move everything alive after start-up (modules, twins, drivers) out of the cyclic
+    garbage collector's reach: a full collection over it takes ~0.1 s of real time on a
+    loaded machine, 0.7 s of clock time at 7x, longer than the safety monitor's 0.5 s
+    stream-silence limit. The samples made afterwards are still collected as usual."""
+    gc.collect()
+    gc.freeze()
 
 
 def _exit_with_parent(stop: threading.Event) -> None:
@@ -122,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gait", default="stance")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -29,7 +29,7 @@ import queue
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,8 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from scenes_spec.keys import HEALTH_TOPIC
+
+from .jsonio import dumps
 
 PROFILE = "exolab"
 LIBRARY = "exolab-recorder"
@@ -59,6 +61,16 @@ class _Message:
     payload: bytes
     log_time_ns: int
     publish_time_ns: int
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """Samples of one topic queued together; written as one MCAP message each."""
+
+    topic: str
+    payloads: Any  # sequence of bytes
+    log_times: Any  # sequence of int, ns
+    publish_times: Any  # sequence of int, ns
 
 
 @dataclass(frozen=True)
@@ -187,12 +199,7 @@ class SessionRecorder:
     def write(self, topic: str, message: Mapping[str, Any], *, log_time_ns: int,
               publish_time_ns: int | None = None) -> bool:
         """Queue one JSON message; returns False (and counts a drop) when the queue is full."""
-        try:
-            payload = json.dumps(message, separators=(",", ":"), allow_nan=False,
-                                 default=_json_default).encode()
-        except ValueError:
-            payload = json.dumps(_finite(message), separators=(",", ":"),
-                                 default=_json_default).encode()
+        payload = dumps(message if isinstance(message, dict) else dict(message))
         return self.write_raw(topic, payload, log_time_ns=log_time_ns,
                               publish_time_ns=publish_time_ns)
 
@@ -206,6 +213,21 @@ class SessionRecorder:
         except queue.Full:
             with self._lock:
                 self.stats.topics[topic].dropped += 1
+            return False
+        return True
+
+    def write_batch(self, topic: str, payloads: Sequence[bytes], log_times: Sequence[int],
+                    publish_times: Sequence[int]) -> bool:
+        """Queue encoded messages of one topic at once (a bus batch); each is written as its
+        own MCAP message with its own times (ns). False (all counted as drops) when the
+        queue is full."""
+        if not payloads:
+            return True
+        try:
+            self._queue.put_nowait(_Batch(topic, payloads, log_times, publish_times))
+        except queue.Full:
+            with self._lock:
+                self.stats.topics[topic].dropped += len(payloads)
             return False
         return True
 
@@ -258,7 +280,11 @@ class SessionRecorder:
                     self.stats.max_queue_depth = depth
                 if item is _STOP:
                     break
-                if isinstance(item, _Message):
+                if isinstance(item, _Batch):
+                    self._write_batch(item)
+                    if self._track_latency:
+                        pending_latency.extend(item.log_times)
+                elif isinstance(item, _Message):
                     self._write_message(item)
                     if self._track_latency:
                         pending_latency.append(item.log_time_ns)
@@ -303,6 +329,25 @@ class SessionRecorder:
                 counters.first_ns = item.log_time_ns
             counters.last_ns = item.log_time_ns
 
+    def _write_batch(self, item: _Batch) -> None:
+        assert self._writer is not None
+        cid = self._channel_id(item.topic)
+        counters = self.stats.topics[item.topic]
+        add = self._writer.add_message
+        sequence = counters.sequence
+        for payload, log_time, publish_time in zip(item.payloads, item.log_times,
+                                                   item.publish_times, strict=True):
+            add(channel_id=cid, log_time=log_time, publish_time=publish_time, data=payload,
+                sequence=sequence)
+            sequence += 1
+        n = sequence - counters.sequence
+        with self._lock:
+            counters.sequence = sequence
+            counters.written += n
+            if counters.first_ns is None:
+                counters.first_ns = item.log_times[0]
+            counters.last_ns = item.log_times[-1]
+
     def _write_health(self) -> None:
         now = self.clock()
         with self._lock:
@@ -340,35 +385,4 @@ def _rate(c: TopicCounters) -> float:
 
 
 def _stringify(data: Mapping[str, Any]) -> dict[str, str]:
-    return {str(k): v if isinstance(v, str) else json.dumps(v, default=_json_default)
-            for k, v in data.items()}
-
-
-def _json_default(value: Any) -> Any:
-    try:
-        import numpy as np
-
-        if isinstance(value, np.generic):
-            return value.item()
-        if isinstance(value, np.ndarray):
-            return value.tolist()
-    except ImportError:  # pragma: no cover - numpy is a dependency
-        pass
-    if isinstance(value, bytes):
-        import base64
-
-        return base64.b64encode(value).decode()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
-def _finite(value: Any) -> Any:
-    """Replace NaN/inf by None recursively (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if value == value and value not in (float("inf"), float("-inf")) else None
-    if isinstance(value, Mapping):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
+    return {str(k): v if isinstance(v, str) else dumps(v).decode() for k, v in data.items()}

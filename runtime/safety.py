@@ -11,12 +11,15 @@ When a cause becomes active the monitor first commands **zero torque** (``zero()
 before anything else), then asks the engine to pause (``pause(reason)``) and tells the
 operator. When every cause has cleared it offers ``resume`` (the engine resumes on the
 operator's confirmation, or by itself when unattended). The monitor runs on the bus
-dispatcher (``on_message``, quick and non-blocking) plus a watchdog thread for silences.
+dispatcher (``on_batch`` for a bus batch, ``on_message`` for one message; quick and
+non-blocking) plus a watchdog thread for silences. Every sample of a batch is checked, in
+order; the plate's ``loaded`` flag is read from the payload bytes without decoding them.
 Times are the shared clock's, so the rules hold at any ``--speed``.
 """
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -106,15 +109,50 @@ class SafetyMonitor:
                 self._clear(cause, self.clock.now_ns())
 
     # ------------------------------------------------------------------ inputs
+    def on_batch(self, batch: Any) -> None:
+        """Feed one bus batch (``topic``, ``payloads``, ``messages()``): every sample counts
+        for the stream's liveness and is checked in order."""
+        topic = batch.topic
+        cfg = self.config
+        if topic == cfg.unloaded_topic:
+            now = self.clock.now_ns()
+            with self._lock:
+                self._seen(topic, now)
+                for payload in batch.payloads:
+                    if _UNLOADED in payload:
+                        self._raise("unloaded", now,
+                                    "force plate unloaded: subject stepped off")
+                    elif _LOADED in payload:
+                        if "unloaded" in self.active:
+                            self._clear("unloaded", now)
+                    else:  # not our compact encoding: decode
+                        loaded = _loaded(payload)
+                        if loaded is False:
+                            self._raise("unloaded", now,
+                                        "force plate unloaded: subject stepped off")
+                        elif loaded and "unloaded" in self.active:
+                            self._clear("unloaded", now)
+            return
+        if topic in cfg.exo_fault_topics or topic in cfg.heart_topics:
+            for message in batch.messages():
+                self.on_message(message)
+            return
+        now = self.clock.now_ns()
+        with self._lock:
+            self._seen(topic, now)
+
+    def _seen(self, topic: str, now: int) -> None:
+        self._last_seen[topic] = now
+        silent = f"silent:{topic}"
+        if silent in self.active:
+            self._clear(silent, now)
+
     def on_message(self, message: Any) -> None:
         """Feed one bus message (``topic``, ``log_time_ns``, ``data``)."""
         topic = message.topic
         now = self.clock.now_ns()
         with self._lock:
-            self._last_seen[topic] = now
-            silent = f"silent:{topic}"
-            if silent in self.active:
-                self._clear(silent, now)
+            self._seen(topic, now)
             cfg = self.config
             if (topic != cfg.unloaded_topic and topic not in cfg.exo_fault_topics
                     and topic not in cfg.heart_topics):
@@ -188,6 +226,19 @@ class SafetyMonitor:
                         self._raise(f"silent:{topic}", now,
                                     f"stream {topic} silent for more than "
                                     f"{self.config.silence_s:g} s")
+
+
+_UNLOADED = b'"loaded":false'
+_LOADED = b'"loaded":true'
+
+
+def _loaded(payload: bytes) -> bool | None:
+    """The ``loaded`` flag of a wrench payload (None when absent or unreadable)."""
+    try:
+        value = json.loads(payload).get("loaded")
+    except (ValueError, AttributeError):
+        return None
+    return value if isinstance(value, bool) else None
 
 
 def _exo_fault(data: dict[str, Any]) -> str:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import json
 import os
 import platform
@@ -48,15 +49,20 @@ from replay.io.mcap_file import load_session
 from scenes_spec import vr as vr_spec
 from scenes_spec.keys import MARKERS_TOPIC
 
-from .bus import Bus, BusMessage
+from .bus import Bus, BusBatch, BusMessage
 from .control import REQUIRED_STREAMS, BusDeviceControl
 from .engine import Engine, Event, SessionProgress, State
 from .recorder import SessionRecorder
 from .safety import SafetyConfig, SafetyMonitor
 from .services import DeviceService, ExoService
 
-MAX_SPEED = float(os.environ.get("EXOLAB_MAX_SPEED", "4"))
-"""Simulated-time factor of ``--speed max`` (idle waits are skipped on top)."""
+MAX_SPEED = float(os.environ.get("EXOLAB_MAX_SPEED", "2.5"))
+"""Simulated-time factor of ``--speed max`` (idle waits are compressed on top; D17, D29).
+
+The device process (twins, drivers, the bus) is one GIL: on the two-core reference machine
+it uses about half a core at real time and saturates between 3x and 4x (a kneeling session at
+3x still saw stream silences of 0.3 s real), and a saturated device process falls behind
+(telemetry backlog, late acknowledgements, silent streams)."""
 
 
 @dataclass
@@ -154,6 +160,11 @@ class _Status:
         with self._lock:
             self.latest_raw[message.topic] = message
             self.rates[message.topic] = self.rates.get(message.topic, 0) + 1
+
+    def on_batch(self, batch: BusBatch) -> None:
+        with self._lock:
+            self.latest_raw[batch.topic] = batch.last()
+            self.rates[batch.topic] = self.rates.get(batch.topic, 0) + len(batch)
 
     def on_state(self, state: State, trial: Any) -> None:
         if trial is None or state in (State.SAFE,):
@@ -278,13 +289,13 @@ def run_session(options: RunOptions) -> SessionResult:
         if old is not None:
             _copy_old(old, recorder)
 
-        def record(message: BusMessage) -> None:
-            recorder.write_raw(message.topic, message.payload, log_time_ns=message.log_time_ns,
-                               publish_time_ns=message.publish_time_ns)
-            counts[message.topic] = counts.get(message.topic, 0) + 1
+        def record(batch: BusBatch) -> None:
+            recorder.write_batch(batch.topic, batch.payloads, batch.log_times,
+                                 batch.publish_times)
+            counts[batch.topic] = counts.get(batch.topic, 0) + len(batch)
 
-        bus.add_sink(record)
-        bus.add_sink(status.on_message)
+        bus.add_batch_sink(record)
+        bus.add_batch_sink(status.on_batch)
 
         for name, device in rig_config.devices.items():
             if device.family == "vr" or separate:
@@ -310,7 +321,7 @@ def run_session(options: RunOptions) -> SessionResult:
                     bus.command("exo", "zero", {}, timeout_s=0.5)
 
         control = BusDeviceControl(bus, zero_fallback=zero_direct)
-        bus.add_sink(control.on_message)
+        bus.add_batch_sink(control.on_batch)
         engine_holder: dict[str, Engine] = {}
 
         def pause(reason: str) -> None:
@@ -341,7 +352,7 @@ def run_session(options: RunOptions) -> SessionResult:
                                config=SafetyConfig(
                                    heart_rate_ceiling_bpm=options.heart_rate_ceiling_bpm),
                                notify=notify)
-        bus.add_sink(safety.on_message)
+        bus.add_batch_sink(safety.on_batch)
         safety.start()
         required_topics = [REQUIRED_STREAMS[d.family] for d in rig_config.devices.values()
                            if d.family in REQUIRED_STREAMS and d.family != "vr"]
@@ -365,6 +376,9 @@ def run_session(options: RunOptions) -> SessionResult:
                         auto_resume=options.yes, progress=progress, on_state=on_state,
                         preflight_devices=list(rig_config.devices))
         engine_holder["engine"] = engine
+        if separate:  # a full cyclic GC pass over the start-up heap stalls every stream
+            gc.collect()
+            gc.freeze()
         if options.on_engine is not None:
             options.on_engine(engine)
         echo(f"session {schedule.subject} ({schedule.gait}, protocols {','.join(letters)}, "

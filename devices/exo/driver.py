@@ -642,8 +642,21 @@ class ExoDriver(Driver):
         if status is None:
             raise DeviceError(f"exo {self.name!r}: HostCommand (enable={enable}, "
                               f"mode={mode.law_name}) not acknowledged within "
-                              f"{(timeout_s or self.ack_timeout_s) * 1e3:.0f} ms")
+                              f"{(timeout_s or self.ack_timeout_s) * 1e3:.0f} ms"
+                              f"{self._backlog_note()}")
         return status, time.monotonic() - sent
+
+    def _backlog_note(self) -> str:
+        """`` (N frames waiting to be received)`` when the bus shows a receive backlog: an
+        acknowledgement waits behind every frame received before it, so a host that cannot
+        keep up with the telemetry misses its acknowledgements."""
+        waiting = getattr(getattr(self._bus, "queue", None), "qsize", None)
+        try:
+            n = int(waiting()) if waiting is not None else 0
+        except Exception:
+            return ""
+        return f" ({n} received frames not yet handled: the host is overloaded)" if n > 50 \
+            else ""
 
     def enable(self) -> ExoState:
         """Enable the drive with mode off (refused while faulted or in another mode)."""
