@@ -85,6 +85,8 @@ class RunOptions:
     #  (default: yes for twins faster than real time, where one process cannot keep up)
     echo: Callable[[str], None] = print
     on_engine: Callable[[Engine], None] | None = None  # tests: reach the engine
+    answers: Path | None = None  # questionnaire answers file (runtime.questionnaires)
+    ask: Any = None  # console questionnaire prompt (runtime.questionnaires.Ask); None: no console
 
 
 @dataclass
@@ -383,7 +385,14 @@ def run_session(options: RunOptions) -> SessionResult:
             options.on_engine(engine)
         echo(f"session {schedule.subject} ({schedule.gait}, protocols {','.join(letters)}, "
              f"seed {schedule.seed}) -> {path}")
+        done_phases = {m.get("phase") for _, _, m in (old.messages.get(MARKERS_TOPIC, [])
+                                                      if old is not None else [])
+                       if m.get("kind") == "questionnaire"}
+        if "pre" not in done_phases:
+            marker("questionnaire", _questionnaire("pre", options, schedule.seed, echo))
         engine.run()
+        if engine.state == State.DONE:
+            marker("questionnaire", _questionnaire("post", options, schedule.seed, echo))
     finally:
         if exo_service is not None:
             with contextlib.suppress(Exception):
@@ -411,6 +420,27 @@ def run_session(options: RunOptions) -> SessionResult:
     return SessionResult(path=path, progress=progress, counts=counts,
                          safety_events=list(safety.events) if safety else [],
                          duration_wall_s=time.monotonic() - wall0)
+
+
+def _questionnaire(phase: str, options: RunOptions, seed: int,
+                   echo: Callable[[str], None]) -> dict[str, Any]:
+    """Administer one phase's questionnaires (source: file, console, simulated or none)."""
+    from protocols import load_questionnaires
+    from runtime.questionnaires import administer, load_answers
+
+    qset = load_questionnaires(phase)
+    if options.answers is not None:
+        answers = load_answers(options.answers).get(phase)
+        if answers is not None:
+            return administer(qset, source="file", answers=answers,
+                              answers_file=str(options.answers))
+    if options.ask is not None:
+        echo(f"{qset.title}")
+        return administer(qset, source="operator", ask=options.ask)
+    if options.twin:
+        return administer(qset, source="simulated", seed=seed)
+    echo(f"  {phase}-session questionnaires not administered (unattended, no --answers file)")
+    return administer(qset, source="not_administered")
 
 
 def _start_device_process(options: RunOptions, clock: Any, schedule: Schedule

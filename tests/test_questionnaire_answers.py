@@ -68,3 +68,17 @@ def test_console_asks_every_item_until_valid() -> None:
     first = post.questionnaires[0].items[0]
     assert rec["answers"][post.questionnaires[0].id][first.id] in (2, first.scale.labels[1])
     assert any("answer 1.." in s for s in said)
+
+
+def test_run_refuses_a_bad_answers_file_before_starting(tmp_path) -> None:
+    from click.testing import CliRunner
+
+    from runtime.cli import cli
+
+    bad = tmp_path / "answers.json"
+    bad.write_text('{"during": {}}')
+    res = CliRunner().invoke(cli, ["run", "--twin", "--subject", "S01", "--yes", "--out",
+                                   str(tmp_path / "s"), "--answers", str(bad)])
+    assert res.exit_code == 2
+    assert "answers.json: unknown phase(s) during" in res.output
+    assert not (tmp_path / "s").exists()

@@ -26,6 +26,9 @@ def test_the_dry_run_scores_end_to_end(twin_session) -> None:
     res = score_session(result.path, out / "score")
     doc = json.loads(res.metrics_path.read_text())
     assert schemas.errors("metrics", doc) == []
+    q = doc["session"]["questionnaires"]
+    assert q["pre"]["source"] == "simulated" and q["post"]["source"] == "simulated"
+    assert q["pre"]["scores"]["jgf"]["fear"] > 0
     trials = doc["trials"]
     assert sorted(t["toi"] for t in trials if t["status"] == "completed") == list(range(1, 9))
     for t in trials:

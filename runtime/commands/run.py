@@ -43,11 +43,15 @@ def _speed(value: str) -> float | str:
               help="dry runs only: override every trial's duration")
 @click.option("--hr-ceiling", type=float, default=180.0, show_default=True,
               help="heart-rate ceiling that pauses the session [bpm]")
+@click.option("--answers", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              default=None, help="questionnaire answers (JSON {pre: {item: value}, post: ...});"
+              " without it they are asked at the console, simulated in unattended dry runs")
 def run(subject: str | None, gait: str, protocols: str, twin: bool, speed: str,
         seed: int | None, yes: bool, out: Path, config_path: Path | None, resume: Path | None,
-        trial_seconds: float | None, hr_ceiling: float) -> None:
+        trial_seconds: float | None, hr_ceiling: float, answers: Path | None) -> None:
     """Run a protocol session; prints the path of the session file when done."""
     from runtime.engine import EngineError, SessionAbortedError
+    from runtime.questionnaires import AnswersError, console_ask, load_answers
     from runtime.session import RunOptions, main_echo, run_session
 
     if resume is None and not subject:
@@ -58,15 +62,21 @@ def run(subject: str | None, gait: str, protocols: str, twin: bool, speed: str,
     if not yes and resume is None:
         click.confirm(f"start the session of {subject} ({gait}, protocols {protocols})?",
                       default=True, abort=True)
+    if answers is not None:
+        try:
+            load_answers(answers)  # fail before any device starts
+        except AnswersError as exc:
+            raise InputError(str(exc)) from None
     options = RunOptions(subject=subject or "S01", gait=gait, protocols=protocols,
                          twin=twin, speed=parsed_speed, seed=seed, yes=yes,
                          out=out, config=config_path, resume=resume, trial_seconds=trial_seconds,
-                         heart_rate_ceiling_bpm=hr_ceiling, echo=main_echo)
+                         heart_rate_ceiling_bpm=hr_ceiling, echo=main_echo, answers=answers,
+                         ask=None if yes else console_ask(click.echo, click.prompt))
     try:
         result = run_session(options)
     except SessionAbortedError as exc:
         raise click.ClickException(str(exc)) from exc
-    except (EngineError, ValueError) as exc:
+    except (EngineError, AnswersError, ValueError) as exc:
         raise InputError(str(exc)) from exc
     except KeyboardInterrupt:
         raise click.ClickException("interrupted: exoskeleton zeroed, file closed") from None
