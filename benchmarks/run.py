@@ -187,6 +187,39 @@ def bench_devices() -> list[Figure]:
     return figures
 
 
+def _rows_to_figures(rows: list[tuple[str, float, str]]) -> list[Figure]:
+    """``(name, seconds, "<= X s" | "info")`` rows of the replay benchmarks as Figures."""
+    out = []
+    for name, value, target in rows:
+        text = target.strip()
+        if text.startswith("<="):
+            parts = text[2:].split()
+            unit = parts[1] if len(parts) > 1 else "s"
+            out.append(Figure(name, value, unit, float(parts[0]), "lower"))
+        else:
+            out.append(Figure(name, value, "s", float("inf"), "lower", note=text))
+    return out
+
+
+def bench_weld() -> list[Figure]:
+    from benchmarks import weld_bench
+
+    return _rows_to_figures(weld_bench.run())
+
+
+def bench_study_statistics() -> list[Figure]:
+    from benchmarks import study_bench
+
+    return _rows_to_figures(study_bench.run())
+
+
+def bench_scoring() -> list[Figure]:
+    """Score the demo session (<= 10 s) and a 16-session study (<= 60 s) on 2 processes."""
+    from benchmarks import scoring_bench
+
+    return _rows_to_figures(scoring_bench.run())
+
+
 BENCHMARKS: list[Callable[[], Figure | list[Figure]]] = [
     bench_ip_from_data,
     bench_ip_from_data_filtfilt,
@@ -194,6 +227,9 @@ BENCHMARKS: list[Callable[[], Figure | list[Figure]]] = [
     bench_published_fit,
     bench_monte_carlo,
     bench_devices,
+    bench_weld,
+    bench_study_statistics,
+    bench_scoring,
 ]
 
 
