@@ -711,10 +711,12 @@ def _hold_the_gil(seconds: float) -> None:
 
 
 def test_simulator_stall_is_no_heartbeat_loss_but_a_dead_host_is() -> None:
-    """At speed 8 a 40 ms stall of the whole process is 320 ms of clock time without a
-    heartbeat: not a loss (the twin and the host were stalled together). A host that stops
-    sending while the twin runs trips the watchdog after 60 ms of clock time."""
-    twin, driver, _, _ = _scaled_pair(8.0)
+    """At speed 2.5 (the --speed max factor) a 40 ms stall of the whole process is 100 ms of
+    clock time without a heartbeat, beyond the 60 ms limit: not a loss (the twin and the host
+    were stalled together). A host that stops sending while the twin runs trips the watchdog
+    after 60 ms of clock time. (At speed 8 the limit is 7.5 ms real: ordinary scheduling
+    delays on a loaded 2-core machine trip it, which made this test flaky.)"""
+    twin, driver, _, _ = _scaled_pair(2.5)
     try:
         time.sleep(0.1)
         _hold_the_gil(0.04)
