@@ -128,7 +128,8 @@ class Engine:
                  skip_idle: bool = False, auto_resume: bool = True,
                  progress: SessionProgress | None = None,
                  on_state: Callable[[State, ScheduledTrial | None], None] | None = None,
-                 preflight_devices: Iterable[str] | None = None) -> None:
+                 preflight_devices: Iterable[str] | None = None,
+                 questionnaire: Callable[[str], dict[str, Any] | None] | None = None) -> None:
         self.schedule = schedule
         self.settings = settings
         self.control = control
@@ -139,6 +140,9 @@ class Engine:
         self.progress = progress or SessionProgress()
         self.on_state = on_state
         self.preflight_devices = tuple(preflight_devices or ())
+        #: ``questionnaire(phase)`` -> the answers to mark (None: skip), called after
+        #: ``session_start`` ("pre") and before ``session_end`` ("post")
+        self.questionnaire = questionnaire
         self.idle_cap_s = 1.0
         self.setup_attempts = 3
         self.events: queue.Queue[Event] = queue.Queue()
@@ -231,6 +235,7 @@ class Engine:
         sched = self.schedule
         self._mark("session_start", subject=sched.subject, gait=sched.gait, seed=sched.seed,
                    trials=len(sched.trials), resumed=bool(self.progress.completed))
+        self._questionnaire("pre")
         self._preflight()
         remaining = [t for t in sched.trials if t.index not in self.progress.completed]
         for i, trial in enumerate(remaining):
@@ -238,8 +243,15 @@ class Engine:
             if i + 1 < len(remaining) and trial.rest_after_s > 0:
                 self._rest(trial)
         self.current = None
+        self._questionnaire("post")
         self._set_state(State.DONE)
         self._mark("session_end", completed=sorted(self.progress.completed))
+
+    def _questionnaire(self, phase: str) -> None:
+        if self.questionnaire is not None:
+            answers = self.questionnaire(phase)
+            if answers is not None:
+                self._mark("questionnaire", **answers)
 
     def _preflight(self) -> None:
         self._set_state(State.PREFLIGHT)

@@ -374,9 +374,19 @@ def run_session(options: RunOptions) -> SessionResult:
                                 "reason": "crash (recovered on resume)"})
         # wait until every required stream is flowing before preflight
         _wait_streams(control, rig_config, clock, timeout_s=10.0)
+        done_phases = {m.get("phase") for _, _, m in (old.messages.get(MARKERS_TOPIC, [])
+                                                      if old is not None else [])
+                       if m.get("kind") == "questionnaire"}
+
+        def questionnaire(phase: str) -> dict[str, Any] | None:
+            if phase in done_phases:  # answered before the crash this run resumes
+                return None
+            return _questionnaire(phase, options, schedule.seed, echo)
+
         engine = Engine(schedule, settings, control, marker, clock, skip_idle=skip_idle,
                         auto_resume=options.yes, progress=progress, on_state=on_state,
-                        preflight_devices=list(rig_config.devices))
+                        preflight_devices=list(rig_config.devices),
+                        questionnaire=questionnaire)
         engine_holder["engine"] = engine
         if separate:  # a full cyclic GC pass over the start-up heap stalls every stream
             gc.collect()
@@ -385,14 +395,7 @@ def run_session(options: RunOptions) -> SessionResult:
             options.on_engine(engine)
         echo(f"session {schedule.subject} ({schedule.gait}, protocols {','.join(letters)}, "
              f"seed {schedule.seed}) -> {path}")
-        done_phases = {m.get("phase") for _, _, m in (old.messages.get(MARKERS_TOPIC, [])
-                                                      if old is not None else [])
-                       if m.get("kind") == "questionnaire"}
-        if "pre" not in done_phases:
-            marker("questionnaire", _questionnaire("pre", options, schedule.seed, echo))
         engine.run()
-        if engine.state == State.DONE:
-            marker("questionnaire", _questionnaire("post", options, schedule.seed, echo))
     finally:
         if exo_service is not None:
             with contextlib.suppress(Exception):
