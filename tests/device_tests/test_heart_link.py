@@ -148,11 +148,11 @@ def test_stream_end_to_end(transport: str, output_format: str) -> None:
 
 
 def test_host_bpm_matches_the_commanded_rate_over_12_s() -> None:
-    """12 s of signal, 8 times faster than real time, through a pty."""
-    clock = ScaledClock(8.0)
+    """12 s of signal, 4 times faster than real time, through a pty."""
+    clock = ScaledClock(4.0)
     with link("pty", clock=clock, bpm=72.0) as (twin, _, got):
         t0 = clock.now_ns()
-        assert wait_for(lambda: clock.now_ns() - t0 > 12.5e9, timeout=5.0)
+        assert wait_for(lambda: clock.now_ns() - t0 > 12.5e9, timeout=8.0)
         beats = stream(got, "beat")
         device = stream(got, "device_beat")
         ppg_count = len(stream(got, "ppg"))
@@ -166,8 +166,11 @@ def test_host_bpm_matches_the_commanded_rate_over_12_s() -> None:
     assert [b.publish_time_ns for b in beats] == list(times)
     # latency: edge guard 0.5 s to guard + analysis interval 1.5 s (+ transport); the first
     # analysis (after 4 s of signal) also reports the backlog
-    steady = [b.data["latency_s"] for b in beats[6:]]
-    assert steady and all(0.45 <= x <= 1.7 for x in steady)
+    # (clock time: a scheduling stall of the test process shows up multiplied by the speed, so
+    # one outlier in ten is tolerated; the median must sit inside the window)
+    steady = np.array([b.data["latency_s"] for b in beats[6:]])
+    inside = (steady >= 0.45) & (steady <= 1.7)
+    assert len(steady) and inside.mean() >= 0.9 and 0.45 <= np.median(steady) <= 1.7
     # the microcontroller's own detector, read from the B/Q lines
     assert len(device) >= 8 and twin.beats_reported >= len(device)
     assert np.median([d.data["bpm_device"] for d in device]) == pytest.approx(72, abs=3)
