@@ -12,12 +12,9 @@ median wall time of a few repetitions after one warm-up call, on synthetic data:
 
 from __future__ import annotations
 
-import statistics
-import time
-from collections.abc import Callable
-
 import numpy as np
 
+from benchmarks.run import median_time
 from biomech.ipcurve import band_centres
 from biomech.ipmodel import ModelSpec, model_ip_curve
 from biomech.lqr import paper_R
@@ -26,17 +23,6 @@ from replay.study_fit import EXO_TOIS, fit_table6
 from replay.study_tables import TOI_CASES, build_study_tables
 
 N_SUBJECTS = 16
-
-
-def _median_time(fn: Callable[[], object], repeat: int) -> float:
-    """Median wall time [s] of ``repeat`` calls after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def synthetic_rows(n_subjects: int = N_SUBJECTS, seed: int = 0) -> list[dict]:
@@ -89,11 +75,11 @@ def synthetic_curves(gait: str, n_subjects: int = N_SUBJECTS, seed: int = 1) -> 
 def run() -> list[tuple[str, float, str]]:
     """Benchmark rows: (name, measured, target text)."""
     rows = synthetic_rows()
-    t_tables = _median_time(lambda: build_study_tables(rows), 5)
+    t_tables = median_time(lambda: build_study_tables(rows), 5)
     stance = synthetic_curves("stance")
     kneel = synthetic_curves("kneeling")
-    t_stance = _median_time(lambda: fit_table6(stance, gait="stance"), 3)
-    t_kneel = _median_time(lambda: fit_table6(kneel, gait="kneeling"), 3)
+    t_stance = median_time(lambda: fit_table6(stance, gait="stance"), 3)
+    t_kneel = median_time(lambda: fit_table6(kneel, gait="kneeling"), 3)
     return [
         (f"study tables: {N_SUBJECTS} subjects x 2 gaits x 8 TOIs, 8 tables + ANOVAs [ms]",
          t_tables * 1e3, "<= 250 ms"),

@@ -6,12 +6,9 @@ after one warm-up) for ``make bench``.
 
 from __future__ import annotations
 
-import statistics
-import time
-from collections.abc import Callable
-
 import numpy as np
 
+from benchmarks.run import median_time
 from replay.weld import masks_from_image, reconstruct_weld, score_masks
 from scenes_spec.workpieces import WORKPIECES
 
@@ -45,16 +42,6 @@ def synthetic_trial(workpiece_id: str = "fillet_l", seconds: float = TRIAL_S,
     return out
 
 
-def _median_s(fn: Callable[[], object], repeat: int = 5) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def run() -> list[tuple[str, float, str]]:
     """Benchmark rows ``(name, seconds, target)``."""
     ink = synthetic_trial()
@@ -62,11 +49,11 @@ def run() -> list[tuple[str, float, str]]:
     rec = reconstruct_weld(wp.id, ink)
     rows = [
         (f"weld: reconstruct + score, 60 s trial ({len(ink)} ink msgs) [s]",
-         _median_s(lambda: reconstruct_weld(wp.id, ink).score()), "<= 0.5 s"),
+         median_time(lambda: reconstruct_weld(wp.id, ink).score(), 5), "<= 0.5 s"),
         ("weld: score from a screenshot (masks + reference cross-sections) [s]",
-         _median_s(lambda: score_masks(*_masks(rec.image), wp)), "<= 0.1 s"),
+         median_time(lambda: score_masks(*_masks(rec.image), wp), 5), "<= 0.1 s"),
         ("weld: score from masks alone (skeleton seam) [s]",
-         _median_s(lambda: score_masks(rec.target, rec.weld)), "<= 0.5 s"),
+         median_time(lambda: score_masks(rec.target, rec.weld), 5), "<= 0.5 s"),
     ]
     return rows
 
