@@ -78,25 +78,27 @@ def _valid_pair(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x[ok], y[ok]
 
 
+def _ellipse_entry(trial: TrialData, topic: str, fields: tuple[str, str],
+                   why: dict[str, str], why_key: str) -> tuple[Ellipse, dict] | None:
+    """Prediction ellipse of two columns of ``topic`` and their decimated samples."""
+    stream = trial.stream(topic)
+    x, y = _valid_pair(stream.column(fields[0]), stream.column(fields[1]))
+    if len(x) < MIN_SAMPLES:
+        why[why_key] = f"{len(x)} valid {topic} samples (< {MIN_SAMPLES})"
+        return None
+    return prediction_ellipse(x, y), {"x": _decimate(x), "y": _decimate(y)}
+
+
 def sway_metrics(trial: TrialData, why: dict[str, str]) -> dict[str, Any]:
-    out: dict[str, Any] = {"cop_area_cm2": None, "cop_ellipse": None, "cop_xy_m": None,
-                           "acc_area_cm2_s4": None, "acc_ellipse": None, "acc_xy_mps2": None}
-    plate = trial.stream(PLATE_TOPIC)
-    x, y = _valid_pair(plate.column("cop_x_m"), plate.column("cop_y_m"))
-    if len(x) >= MIN_SAMPLES:
-        e = prediction_ellipse(x, y)
-        out.update(cop_area_cm2=e.area * M2_TO_CM2, cop_ellipse=_ellipse_dict(e),
-                   cop_xy_m={"x": _decimate(x), "y": _decimate(y)})
-    else:
-        why["cop_sway"] = f"{len(x)} valid {PLATE_TOPIC} samples (< {MIN_SAMPLES})"
-    imu = trial.stream(IMU_TOPIC)
-    ax, ay = _valid_pair(imu.column("acc_x_mps2"), imu.column("acc_y_mps2"))
-    if len(ax) >= MIN_SAMPLES:
-        e = prediction_ellipse(ax, ay)
-        out.update(acc_area_cm2_s4=e.area * M2_TO_CM2, acc_ellipse=_ellipse_dict(e),
-                   acc_xy_mps2={"x": _decimate(ax), "y": _decimate(ay)})
-    else:
-        why["acc_sway"] = f"{len(ax)} valid {IMU_TOPIC} samples (< {MIN_SAMPLES})"
+    out: dict[str, Any] = {}
+    for kind, topic, fields, area_key, xy_key in (
+            ("cop", PLATE_TOPIC, ("cop_x_m", "cop_y_m"), "cop_area_cm2", "cop_xy_m"),
+            ("acc", IMU_TOPIC, ("acc_x_mps2", "acc_y_mps2"), "acc_area_cm2_s4", "acc_xy_mps2")):
+        found = _ellipse_entry(trial, topic, fields, why, f"{kind}_sway")
+        e, xy = found if found is not None else (None, None)
+        out[area_key] = e.area * M2_TO_CM2 if e is not None else None
+        out[f"{kind}_ellipse"] = _ellipse_dict(e) if e is not None else None
+        out[xy_key] = xy
     return out
 
 
@@ -192,7 +194,7 @@ def quality_metrics(trial: TrialData, session: SessionData) -> dict[str, Any]:
     bad = 0
     dur = max(trial.duration_s, 1e-9)
     for topic, rate in EXPECTED_RATES_HZ.items():
-        if topic not in trial._raw:
+        if not trial.recorded(topic):
             continue
         s = trial.stream(topic)
         limit = max(GAP_PERIODS / rate, GAP_MIN_S)

@@ -18,16 +18,14 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import platform
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from replay.io.trials import SessionData, read_session
+from replay.jsonready import json_ready
 from replay.metrics import com_height_m, flat_row, trial_metrics
 from scenes_spec import schemas
 
@@ -69,22 +67,7 @@ def session_metrics(session: SessionData, out_dir: Path | None = None) -> dict[s
         },
         "trials": trials,
     }
-    return _jsonable(doc)
-
-
-def _jsonable(value: Any) -> Any:
-    """NaN/inf -> None, numpy scalars -> Python (JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+    return json_ready(doc)
 
 
 def write_trials_csv(rows: list[dict[str, Any]], path: Path) -> Path:

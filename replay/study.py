@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from replay.io.trials import SessionReadError
+from replay.jsonready import json_ready
 from replay.score import score_session, write_trials_csv
 
 
@@ -175,20 +176,12 @@ def score_study(paths: Sequence[Path | str], out_dir: Path | str, *,
                       "seconds": round(o.seconds, 3)} for o in outcomes],
         "tables": tables, "fits": fits,
     }
-    (out / "study.json").write_text(json.dumps(summary, indent=1, default=_plain) + "\n",
+    (out / "study.json").write_text(json.dumps(json_ready(summary), indent=1) + "\n",
                                     encoding="utf-8")
     report_path = None
     if report:
         report_path = _report(summary, out)
     return StudyScore(out, outcomes, tables, fits, report_path, time.perf_counter() - t0)
-
-
-def _plain(value: Any) -> Any:
-    if hasattr(value, "item"):
-        return value.item()
-    if hasattr(value, "__dict__"):
-        return vars(value)
-    return str(value)
 
 
 def _tables(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
@@ -199,7 +192,7 @@ def _tables(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
     st.write_all_csv(study, out / "tables")
     report: dict[str, Any] = {}
     for gait, by_name in study.tables.items():
-        report[gait] = {"tables": [_report_table(t, st) for t in by_name.values()]}
+        report[gait] = {"tables": [st.report_table(t) for t in by_name.values()]}
     return {"text": [st.render_study_text(study)], "gaits": report,
             "data": study.to_dict(), "n_rows": study.n_rows, "notes": study.notes}
 
@@ -250,24 +243,6 @@ def _write_generic_csv(table: dict[str, Any], path: Path) -> None:
         w = csv.writer(f)
         w.writerow(table["columns"])
         w.writerows(table["rows"])
-
-
-def _report_table(table: Any, st: Any) -> dict[str, Any]:
-    """One study table as ``{name, title, columns, rows, notes}`` for the HTML report."""
-    columns = ["Metric", *[f"TOI {t} ({table.cases[t]})" for t in table.tois]]
-    body = []
-    for row in table.rows:
-        body.append([f"{row.label} ({row.unit})",
-                     *[st._cell_text(c, table.show_se) for c in row.cells]])
-    for metric, by_subject in table.per_subject.items():
-        for subject, by_toi in by_subject.items():
-            body.append([f"{subject} {metric}", *[st.fmt_num(by_toi[t]) for t in table.tois]])
-    notes = [f"{row.label} {t.scope}: {st._test_text(t)}" for row in table.rows
-             for t in row.tests]
-    notes.append(f"{len(table.subjects)} subjects; cells: mean +- SD"
-                 + (" [SE]" if table.show_se else "") + " (n)")
-    return {"name": f"{table.gait}_{table.name}", "title": f"{table.gait}: {table.title}",
-            "columns": columns, "rows": body, "notes": notes}
 
 
 def _fits(curves: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:

@@ -501,6 +501,24 @@ def render_text(table: StudyTable) -> str:
     return "\n".join(lines)
 
 
+def report_table(table: StudyTable) -> dict[str, object]:
+    """One study table as ``{name, title, columns, rows, notes}`` for the HTML report."""
+    columns = ["Metric", *[f"TOI {t} ({table.cases[t]})" for t in table.tois]]
+    body = []
+    for row in table.rows:
+        body.append([f"{row.label} ({row.unit})",
+                     *[_cell_text(c, table.show_se) for c in row.cells]])
+    for metric, by_subject in table.per_subject.items():
+        for subject, by_toi in by_subject.items():
+            body.append([f"{subject} {metric}", *[fmt_num(by_toi[t]) for t in table.tois]])
+    notes = [f"{row.label} {t.scope}: {_test_text(t)}" for row in table.rows
+             for t in row.tests]
+    notes.append(f"{len(table.subjects)} subjects; cells: mean +- SD"
+                 + (" [SE]" if table.show_se else "") + " (n)")
+    return {"name": f"{table.gait}_{table.name}", "title": f"{table.gait}: {table.title}",
+            "columns": columns, "rows": body, "notes": notes}
+
+
 def render_study_text(study: StudyTables) -> str:
     """All tables, one after another, with the input notes."""
     parts = [render_text(t) for by_name in study.tables.values() for t in by_name.values()]

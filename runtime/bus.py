@@ -278,11 +278,11 @@ class Bus:
         device, _, stream = rest.partition("/")
         if not device or not stream or "/" in stream or not body:
             return None
-        if times is not None and len(times) == _TIMES.size:  # one sample
-            t, p = _TIMES.unpack(times)
+        if times is not None and len(times) == SAMPLE_TIMES.size:  # one sample
+            t, p = SAMPLE_TIMES.unpack(times)
             return BusBatch(device, stream, (body,), (t,), (p,))
-        if times is not None and len(times) % _TIMES.size == 0:
-            n = len(times) // _TIMES.size
+        if times is not None and len(times) % SAMPLE_TIMES.size == 0:
+            n = len(times) // SAMPLE_TIMES.size
             payloads = body.split(b"\n")
             if len(payloads) != n:
                 return None
@@ -363,7 +363,8 @@ class Bus:
             self.session.close()
 
 
-_TIMES = struct.Struct("<qq")
+SAMPLE_TIMES = struct.Struct("<qq")
+"""One sample's times in the attachment: ``<q log_time_ns><q publish_time_ns>``."""
 
 
 def encode_payload(data: Mapping[str, Any], counter: int | None = None) -> bytes:

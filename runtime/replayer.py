@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import heapq
 import json
-import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,9 +23,9 @@ from pathlib import Path
 import zenoh
 
 from replay.io.fast_mcap import RawSession, scan
+from runtime.bus import SAMPLE_TIMES
 from scenes_spec.keys import DEFAULT_RIG, stream_key
 
-_TIMES = struct.Struct("<qq")
 SKIPPED_PREFIXES = ("/health/",)
 #: the stream that carries the recording's metadata records (JSON ``{name: {key: value}}``),
 #: sent once before the first message; ``exolab record`` writes it back as MCAP metadata
@@ -89,7 +88,7 @@ def replay_session(path: Path | str, session: zenoh.Session, *, rig: str = DEFAU
                     stream_key(device, stream, rig), encoding=zenoh.Encoding.APPLICATION_JSON,
                     congestion_control=zenoh.CongestionControl.BLOCK)
                 publishers[topic] = pub
-            pub.put(payload, attachment=_TIMES.pack(log_ns, pub_ns or log_ns))
+            pub.put(payload, attachment=SAMPLE_TIMES.pack(log_ns, pub_ns or log_ns))
             stats.messages += 1
             stats.per_topic[topic] = stats.per_topic.get(topic, 0) + 1
             stats.span_s = (log_ns - t_first) / 1e9

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import zstandard
 
-MAGIC = b"\x89MCAP0\r\n"
+MAGIC = b"\x89MCAP0\r\n"  # the file's opening and closing bytes (MCAP spec)
 
 OP_HEADER = 0x01
 OP_FOOTER = 0x02

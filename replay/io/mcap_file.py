@@ -23,7 +23,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-MAGIC = b"\x89MCAP0\r\n"
+from replay.io.fast_mcap import MAGIC
 
 
 class NotMcapError(ValueError):

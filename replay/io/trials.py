@@ -27,9 +27,7 @@ from typing import Any
 import numpy as np
 
 from replay.io.fast_mcap import McapFormatError, RawSession, RawTopic, scan
-from scenes_spec.keys import MARKERS_TOPIC
-
-HEALTH_TOPIC = "/health/streams"
+from scenes_spec.keys import HEALTH_TOPIC, MARKERS_TOPIC
 
 #: topics that scoring reads (the 1 kHz plate and 500 Hz PPG raw streams are not needed)
 SCORING_TOPICS: frozenset[str] = frozenset({
@@ -187,6 +185,10 @@ class TrialData:
 
     def has(self, topic: str) -> bool:
         return len(self.stream(topic)) > 0
+
+    def recorded(self, topic: str) -> bool:
+        """True when the file (as read) holds ``topic`` at all, inside this trial or not."""
+        return topic in self._raw
 
     def stream(self, topic: str) -> Stream:
         """Messages of ``topic`` with ``start <= log_time < stop`` (empty when absent)."""

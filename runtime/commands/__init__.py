@@ -12,11 +12,12 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import click
-import numpy as np
+
+from replay.jsonready import json_ready
 
 ERROR_PREFIX = "exolab: error: "
 INPUT_ERROR_EXIT_CODE = 2
@@ -100,21 +101,6 @@ class FloatList(click.ParamType):
 
 FLOAT_LIST = FloatList()
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
-
-
-def json_ready(value: Any) -> Any:
-    """Plain JSON types: numpy scalars/arrays to Python, NaN/inf to None (null)."""
-    if isinstance(value, Mapping):
-        return {str(k): json_ready(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return json_ready(value.tolist())
-    if isinstance(value, list | tuple):
-        return [json_ready(v) for v in value]
-    if isinstance(value, np.generic):
-        return json_ready(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def echo_json(value: Any) -> None:

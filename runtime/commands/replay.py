@@ -10,18 +10,7 @@ from pathlib import Path
 import click
 
 from runtime.commands import InputError
-
-
-def _speed(value: str) -> float | None:
-    if value == "max":
-        return None
-    try:
-        speed = float(value)
-    except ValueError:
-        raise click.BadParameter(f"{value!r} is not a number or 'max'") from None
-    if speed <= 0:
-        raise click.BadParameter("must be positive")
-    return speed
+from runtime.commands.run import parse_speed
 
 
 def _stop_event() -> threading.Event:
@@ -47,7 +36,8 @@ def replay(session_file: Path, speed: str, listen: tuple[str, ...], connect: tup
     from replay.io.fast_mcap import McapFormatError
     from runtime.replayer import replay_session
 
-    factor = _speed(speed)
+    parsed = parse_speed(speed)
+    factor = None if parsed == "max" else float(parsed)
     if not session_file.is_file():
         raise InputError(f"{session_file}: no such file")
     try:

@@ -9,7 +9,8 @@ import click
 from runtime.commands import InputError
 
 
-def _speed(value: str) -> float | str:
+def parse_speed(value: str) -> float | str:
+    """``--speed``: a positive factor, or ``max``."""
     if value == "max":
         return "max"
     try:
@@ -56,7 +57,7 @@ def run(subject: str | None, gait: str, protocols: str, twin: bool, speed: str,
 
     if resume is None and not subject:
         raise InputError("--subject is required (or --resume FILE)")
-    parsed_speed = _speed(speed) if speed is not None else (None if resume else 1.0)
+    parsed_speed = parse_speed(speed) if speed is not None else (None if resume else 1.0)
     if parsed_speed not in (None, 1.0) and not twin and resume is None:
         raise InputError("--speed other than 1 needs --twin (real devices run in real time)")
     if not yes and resume is None:
